@@ -1,0 +1,1 @@
+"""AFRG common library (key expressions, messages, configuration, Zenoh session, runtime)."""

@@ -1,0 +1,91 @@
+"""Key expressions of the AFRG Zenoh contract (SPEC §2), built from a cell name.
+
+Every key lives under ``afrg/<cell>/`` so one Zenoh network can carry many cells. This module
+is the only place key strings are spelled; services ask a :class:`CellKeys` for them.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+#: Bumped when a key's meaning or payload changes incompatibly.
+KEYSPACE_VERSION = 1
+
+_NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+
+
+def validate_name(kind: str, name: str) -> str:
+    """Return ``name`` if it is a legal single key chunk, else raise ``ValueError``."""
+    if not isinstance(name, str) or not _NAME.match(name):
+        raise ValueError(f"{kind} {name!r} must be 1-64 characters of [A-Za-z0-9_-]")
+    return name
+
+
+@dataclass(frozen=True)
+class CellKeys:
+    """All key expressions of one robot cell."""
+
+    cell: str = "cell0"
+
+    def __post_init__(self) -> None:
+        validate_name("cell name", self.cell)
+
+    @property
+    def root(self) -> str:
+        return f"afrg/{self.cell}"
+
+    @property
+    def all(self) -> str:
+        """Everything of this cell (what the telemetry bridge subscribes to)."""
+        return f"{self.root}/**"
+
+    @property
+    def audio_raw(self) -> str:
+        return f"{self.root}/audio/raw"
+
+    @property
+    def audio_psd(self) -> str:
+        return f"{self.root}/audio/psd"
+
+    @property
+    def force_estimate(self) -> str:
+        return f"{self.root}/force/estimate"
+
+    @property
+    def force_measured(self) -> str:
+        return f"{self.root}/force/measured"
+
+    @property
+    def robot_state(self) -> str:
+        return f"{self.root}/robot/state"
+
+    @property
+    def robot_command(self) -> str:
+        return f"{self.root}/robot/command"
+
+    @property
+    def process_truth(self) -> str:
+        return f"{self.root}/process/truth"
+
+    @property
+    def job_control(self) -> str:
+        """Queryable for job start/stop/status requests."""
+        return f"{self.root}/job/control"
+
+    @property
+    def job_events(self) -> str:
+        """Job progress and result events."""
+        return f"{self.root}/job/events"
+
+    @property
+    def health_all(self) -> str:
+        return f"{self.root}/health/*"
+
+    def health(self, service: str) -> str:
+        """Liveliness token of one service."""
+        return f"{self.root}/health/{validate_name('service name', service)}"
+
+    def stats(self, service: str) -> str:
+        """Queryable returning one service's message counters (msgpack map)."""
+        return f"{self.health(service)}/stats"

@@ -1,0 +1,251 @@
+"""The service runtime: one way for every service to start, count, report health and stop.
+
+A :class:`Service` owns the Zenoh session of one process. It declares the liveliness token
+``afrg/<cell>/health/<name>``, serves its message counters on ``.../stats``, turns SIGTERM and
+SIGINT into a clean stop, and wraps subscriptions so that a payload which does not decode is
+dropped, counted and logged once per burst instead of reaching (or crashing) the core::
+
+    with Service("estimator", settings) as svc:
+        pub = svc.publisher(svc.keys.force_estimate)
+        svc.subscribe(svc.keys.audio_psd, PsdFrame, on_frame)
+        svc.wait()
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from typing import Callable, Generic, TypeVar
+
+import msgpack
+import zenoh
+
+from .config import RuntimeSettings
+from .keys import CellKeys
+from .messages import Message, MessageError
+from .session import open_session
+
+M = TypeVar("M", bound=Message)
+
+log = logging.getLogger("afrg")
+
+
+class BurstLog:
+    """Log the first event of a burst, then at most one summary line per ``interval_s``."""
+
+    def __init__(self, logger: logging.Logger, interval_s: float = 5.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self._logger = logger
+        self._interval_s = interval_s
+        self._clock = clock
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = defaultdict(int)
+        self._lock = threading.Lock()
+
+    def warning(self, topic: str, message: str) -> bool:
+        """Log ``message`` under ``topic`` unless one was logged less than an interval ago.
+
+        Returns whether a line was written.
+        """
+        now = self._clock()
+        with self._lock:
+            last = self._last.get(topic)
+            if last is not None and now - last < self._interval_s:
+                self._suppressed[topic] += 1
+                return False
+            suppressed = self._suppressed.pop(topic, 0)
+            self._last[topic] = now
+        extra = f" ({suppressed} similar suppressed)" if suppressed else ""
+        self._logger.warning("%s%s", message, extra)
+        return True
+
+
+@dataclass
+class KeyCounters:
+    received: int = 0
+    published: int = 0
+    invalid: int = 0
+    dropped: int = 0
+
+
+class TypedPublisher(Generic[M]):
+    """A Zenoh publisher that encodes messages and counts them."""
+
+    def __init__(self, service: "Service", key: str, express: bool) -> None:
+        self._service = service
+        self.key = key
+        self._pub = service.session.declare_publisher(
+            key, congestion_control=zenoh.CongestionControl.BLOCK if not express else zenoh.CongestionControl.DROP,
+            express=express)
+
+    def put(self, msg: Message) -> None:
+        self._pub.put(msg.encode())
+        self._service.count(self.key, "published")
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+class Service:
+    """Runtime of one service process (see module docstring)."""
+
+    def __init__(self, name: str, settings: RuntimeSettings, *, handle_signals: bool = True,
+                 session: zenoh.Session | None = None) -> None:
+        self.name = name
+        self.settings = settings
+        self.keys = CellKeys(settings.cell)
+        self.keys.health(name)  # validates the name early
+        self.stop_event = threading.Event()
+        self.started_at = time.monotonic()
+        self._handle_signals = handle_signals
+        self._external_session = session
+        self._session: zenoh.Session | None = None
+        self._counters: dict[str, KeyCounters] = defaultdict(KeyCounters)
+        self._counter_lock = threading.Lock()
+        self._declared: list = []
+        self._extra_stats: dict[str, Callable[[], object]] = {}
+        self.burst_log = BurstLog(logging.getLogger(f"afrg.{name}"))
+        self.log = logging.getLogger(f"afrg.{name}")
+        self._old_handlers: dict[int, object] = {}
+
+    # ---------------------------------------------------------------- lifecycle
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError(f"service {self.name} is not started (use it as a context manager)")
+        return self._session
+
+    def __enter__(self) -> "Service":
+        self._session = self._external_session or open_session(self.settings.zenoh)
+        self._declared.append(self._session.liveliness().declare_token(self.keys.health(self.name)))
+        self._declared.append(self._session.declare_queryable(self.keys.stats(self.name), self._on_stats_query))
+        if self._handle_signals and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                self._old_handlers[sig] = signal.signal(sig, self._on_signal)
+        self.log.info("started on cell %s (zenoh %s, connect=%s, listen=%s)", self.settings.cell,
+                      self.settings.zenoh.mode, list(self.settings.zenoh.connect),
+                      list(self.settings.zenoh.listen))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop_event.set()
+        for sig, handler in self._old_handlers.items():
+            signal.signal(sig, handler)
+        self._old_handlers.clear()
+        for obj in reversed(self._declared):
+            try:
+                obj.undeclare()
+            except Exception:  # already closed or undeclared: nothing left to release
+                pass
+        self._declared.clear()
+        if self._session is not None and self._external_session is None:
+            self._session.close()
+        self._session = None
+        self.log.info("stopped")
+
+    def _on_signal(self, signum, _frame) -> None:
+        self.log.info("received %s, shutting down", signal.Signals(signum).name)
+        self.stop_event.set()
+
+    def stop(self) -> None:
+        self.stop_event.set()
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Block until stopped (signal or :meth:`stop`); return whether it stopped."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while not self.stop_event.is_set():
+            remaining = 0.2 if deadline is None else min(0.2, deadline - time.monotonic())
+            if remaining <= 0:
+                return False
+            self.stop_event.wait(remaining)  # short waits keep signal handlers responsive
+        return True
+
+    # ---------------------------------------------------------------- counters
+
+    def count(self, key: str, what: str, n: int = 1) -> None:
+        with self._counter_lock:
+            c = self._counters[key]
+            setattr(c, what, getattr(c, what) + n)
+
+    def counters(self, key: str) -> KeyCounters:
+        with self._counter_lock:
+            c = self._counters[key]
+            return KeyCounters(c.received, c.published, c.invalid, c.dropped)
+
+    def add_stats(self, name: str, getter: Callable[[], object]) -> None:
+        """Expose one more figure (msgpack-serialisable) in the stats reply."""
+        self._extra_stats[name] = getter
+
+    def stats(self) -> dict:
+        with self._counter_lock:
+            keys = {k: vars(c).copy() for k, c in self._counters.items()}
+        extra = {}
+        for name, getter in self._extra_stats.items():
+            try:
+                extra[name] = getter()
+            except Exception as exc:  # a broken getter must not break the health endpoint
+                extra[name] = f"error: {exc}"
+        return {"service": self.name, "cell": self.settings.cell,
+                "uptime_s": time.monotonic() - self.started_at, "keys": keys, **extra}
+
+    def _on_stats_query(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.stats(self.name), msgpack.packb(self.stats(), use_bin_type=True))
+
+    # ---------------------------------------------------------------- pub/sub
+
+    def publisher(self, key: str, *, express: bool = True) -> TypedPublisher:
+        pub = TypedPublisher(self, key, express)
+        self._declared.append(pub)
+        return pub
+
+    def subscribe(self, key: str, msg_type: type[M], callback: Callable[[M], None]) -> None:
+        """Subscribe to ``key``; ``callback`` only ever sees valid ``msg_type`` messages.
+
+        Runs on a Zenoh thread. An exception in ``callback`` counts as dropped and is logged
+        once per burst; it does not reach Zenoh.
+        """
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            self.count(key, "received")
+            try:
+                msg = msg_type.decode(sample.payload.to_bytes())
+            except MessageError as exc:
+                self.count(key, "invalid")
+                self.burst_log.warning(f"invalid:{key}", f"dropped invalid payload on {sample.key_expr}: {exc}")
+                return
+            try:
+                callback(msg)
+            except Exception as exc:
+                self.count(key, "dropped")
+                self.burst_log.warning(f"error:{key}", f"handler for {key} failed: {exc!r}")
+                self.log.debug("handler failure", exc_info=True)
+
+        self._declared.append(self.session.declare_subscriber(key, on_sample))
+
+    def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> None:
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                handler(query)
+            except Exception as exc:
+                self.count(key, "dropped")
+                self.burst_log.warning(f"query:{key}", f"query handler for {key} failed: {exc!r}")
+
+        self._declared.append(self.session.declare_queryable(key, on_query))
+
+
+def query_stats(session: zenoh.Session, keys: CellKeys, service: str, timeout_s: float = 2.0) -> dict | None:
+    """Ask one service for its counters; ``None`` if it does not answer in time."""
+    for reply in session.get(keys.stats(service), timeout=timeout_s):
+        if reply.ok is not None:
+            return msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+    return None
+
+
+def configure_logging(level: str = "INFO") -> None:
+    logging.basicConfig(level=getattr(logging, level, logging.INFO),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")

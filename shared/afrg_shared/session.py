@@ -1,0 +1,41 @@
+"""The one Zenoh session factory of the project.
+
+Peer mode with explicit endpoints and multicast scouting off by default (SPEC §9: multicast does
+not work on loopback here, and explicit endpoints keep tests hermetic).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import zenoh
+
+from .config import ZenohSettings
+
+_log_once = threading.Lock()
+_log_ready = False
+
+
+def _init_zenoh_logging() -> None:
+    global _log_ready
+    with _log_once:
+        if not _log_ready:
+            zenoh.init_log_from_env_or("error")
+            _log_ready = True
+
+
+def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
+    """Translate our settings into a ``zenoh.Config``."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(settings.mode))
+    conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+    conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+    return conf
+
+
+def open_session(settings: ZenohSettings) -> zenoh.Session:
+    """Open a Zenoh session; close it with ``session.close()`` or use it as a context manager."""
+    _init_zenoh_logging()
+    return zenoh.open(zenoh_config(settings))

@@ -1,0 +1,33 @@
+"""The UR5 model that the simulator and the controller share (example-robot-data's URDF)."""
+
+from __future__ import annotations
+
+import functools
+import math
+import sys
+from pathlib import Path
+
+#: UR5 (CB3) Denavit-Hartenberg parameters, SPEC §5.
+DH_D_M = (0.089159, 0.0, 0.0, 0.10915, 0.09465, 0.0823)
+DH_A_M = (0.0, -0.425, -0.39225, 0.0, 0.0, 0.0)
+DH_ALPHA_RAD = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
+JOINT_NAMES = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
+               "wrist_1_joint", "wrist_2_joint", "wrist_3_joint")
+MAX_JOINT_SPEED_RAD_S = math.pi  # 180 deg/s
+
+
+@functools.cache
+def robots_dir() -> Path:
+    """The ``robots`` folder installed by the ``example-robot-data`` package (cmeel layout)."""
+    for entry in map(Path, sys.path):
+        candidate = entry / "cmeel.prefix" / "share" / "example-robot-data" / "robots"
+        if (candidate / "ur_description").is_dir():
+            return candidate
+    raise FileNotFoundError(
+        "example-robot-data is not installed (pip install example-robot-data): the UR5 URDF "
+        "and meshes come from it")
+
+
+def ur5_urdf_path() -> Path:
+    """Path of the UR5 URDF (``package://`` mesh paths are relative to :func:`robots_dir`)."""
+    return robots_dir() / "ur_description" / "urdf" / "ur5_robot.urdf"
