@@ -26,7 +26,7 @@ import zenoh
 
 from .config import RuntimeSettings
 from .keys import CellKeys
-from .messages import Message, MessageError
+from .messages import Message, MessageError, decode_any
 from .session import open_session
 
 M = TypeVar("M", bound=Message)
@@ -224,6 +224,27 @@ class Service:
                 self.count(key, "dropped")
                 self.burst_log.warning(f"error:{key}", f"handler for {key} failed: {exc!r}")
                 self.log.debug("handler failure", exc_info=True)
+
+        self._declared.append(self.session.declare_subscriber(key, on_sample))
+
+    def subscribe_any(self, key: str, callback: Callable[[str, Message], None]) -> None:
+        """Subscribe to every message kind under ``key`` (e.g. ``keys.all``); counters are
+        kept per concrete key. ``callback(key, message)`` only sees valid messages."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            concrete = str(sample.key_expr)
+            self.count(concrete, "received")
+            try:
+                msg = decode_any(sample.payload.to_bytes())
+            except MessageError as exc:
+                self.count(concrete, "invalid")
+                self.burst_log.warning(f"invalid:{concrete}", f"dropped invalid payload on {concrete}: {exc}")
+                return
+            try:
+                callback(concrete, msg)
+            except Exception as exc:
+                self.count(concrete, "dropped")
+                self.burst_log.warning(f"error:{concrete}", f"handler for {concrete} failed: {exc!r}")
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 

@@ -31,3 +31,26 @@ def robots_dir() -> Path:
 def ur5_urdf_path() -> Path:
     """Path of the UR5 URDF (``package://`` mesh paths are relative to :func:`robots_dir`)."""
     return robots_dir() / "ur_description" / "urdf" / "ur5_robot.urdf"
+
+
+def ur5_urdf_with_stl_meshes(dest_dir: str | Path) -> Path:
+    """Write a copy of the UR5 URDF whose meshes are absolute paths to the STL files.
+
+    MuJoCo and rerun cannot resolve ``package://`` URIs and do not read the .dae visuals, so
+    every mesh (visual and collision) points at the collision STL of its link.
+    """
+    import re
+
+    root = robots_dir()
+    text = ur5_urdf_path().read_text()
+
+    def absolute_stl(match: re.Match) -> str:
+        rel = match.group(1)
+        rel = rel.replace("/visual/", "/collision/").replace(".dae", ".stl")
+        return f'filename="{root / rel}"'
+
+    text = re.sub(r'filename="package://example-robot-data/robots/([^"]+)"', absolute_stl, text)
+    dest = Path(dest_dir) / "ur5_stl.urdf"
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    dest.write_text(text)
+    return dest

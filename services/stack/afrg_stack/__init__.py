@@ -1,0 +1,1 @@
+"""AFRG whole-cell tooling: the full stack, dataset collection and experiments."""

@@ -1,0 +1,1 @@
+"""AFRG telemetry bridge (Zenoh -> rerun)."""
