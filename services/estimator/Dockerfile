@@ -1,0 +1,17 @@
+# AFRG estimator service. Build from the repository root:
+#   docker build -f services/estimator/Dockerfile -t afrg-estimator .
+ARG BASE_IMAGE=python:3.11-slim
+FROM ${BASE_IMAGE}
+ARG PIP_FIND_LINKS=/wheels
+# e.g. --build-arg PIP_INSTALL_OPTS=--no-index to install only from docker/wheels (offline builds)
+ARG PIP_INSTALL_OPTS=
+ENV PIP_FIND_LINKS=${PIP_FIND_LINKS} PYTHONUNBUFFERED=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+# torch is pinned; point PIP_FIND_LINKS/PIP_INDEX_URL at a CPU wheel source to avoid the CUDA build
+COPY docker/wheels/ /wheels/
+COPY shared/ /src/shared/
+COPY services/audio/ /src/services/audio/
+COPY services/estimator/ /src/services/estimator/
+RUN python3 -m venv /opt/afrg && /opt/afrg/bin/pip install --no-cache-dir ${PIP_INSTALL_OPTS} /src/shared /src/services/audio /src/services/estimator \
+    && rm -rf /wheels
+ENV PATH=/opt/afrg/bin:$PATH
+ENTRYPOINT ["afrg"]

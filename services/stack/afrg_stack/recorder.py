@@ -1,0 +1,174 @@
+"""Collects a run's streams from Zenoh into arrays, and turns them into a summary and a report."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from afrg_shared.keys import CellKeys
+from afrg_shared.messages import ForceEstimate, JobStatus, MessageError, ProcessTruth, Wrench
+from afrg_shared.metrics import line_residual_mm, rmse, step_response_metrics
+
+
+@dataclass
+class RunTrace:
+    """Per-tick series of one run, keyed by tick so streams can be joined exactly."""
+
+    estimate: dict[int, float] = field(default_factory=dict)
+    measured: dict[int, float] = field(default_factory=dict)
+    truth_fn: dict[int, float] = field(default_factory=dict)
+    tool_speed: dict[int, float] = field(default_factory=dict)
+    t_of_tick: dict[int, float] = field(default_factory=dict)
+    statuses: list[JobStatus] = field(default_factory=list)
+    last_truth: ProcessTruth | None = None
+    invalid: int = 0
+
+
+class StreamRecorder:
+    """Subscribes to the force, truth and job streams of one cell and records them."""
+
+    def __init__(self, session: zenoh.Session, keys: CellKeys) -> None:
+        self.trace = RunTrace()
+        self._lock = threading.Lock()
+        self._status_event = threading.Condition(self._lock)
+        self._subs = [
+            session.declare_subscriber(keys.force_estimate, self._on(ForceEstimate, self._estimate)),
+            session.declare_subscriber(keys.force_measured, self._on(Wrench, self._wrench)),
+            session.declare_subscriber(keys.process_truth, self._on(ProcessTruth, self._truth)),
+            session.declare_subscriber(keys.job_events, self._on(JobStatus, self._status)),
+        ]
+
+    def _on(self, cls, handler):
+        def callback(sample: zenoh.Sample) -> None:
+            try:
+                msg = cls.decode(sample.payload.to_bytes())
+            except MessageError:
+                with self._lock:
+                    self.trace.invalid += 1
+                return
+            with self._lock:
+                handler(msg)
+        return callback
+
+    def _estimate(self, msg: ForceEstimate) -> None:
+        if msg.valid:
+            self.trace.estimate[msg.tick] = msg.force_n
+
+    def _wrench(self, msg: Wrench) -> None:
+        self.trace.measured[msg.tick] = msg.normal_force_n
+        self.trace.t_of_tick[msg.tick] = msg.t
+
+    def _truth(self, msg: ProcessTruth) -> None:
+        self.trace.truth_fn[msg.tick] = msg.fn_true_n
+        self.trace.tool_speed[msg.tick] = msg.tool_speed_rad_s
+        self.trace.t_of_tick[msg.tick] = msg.t
+        self.trace.last_truth = msg
+
+    def _status(self, msg: JobStatus) -> None:
+        self.trace.statuses.append(msg)
+        self._status_event.notify_all()
+
+    def wait_for_status(self, job_id: str, states: set[str], timeout_s: float) -> JobStatus | None:
+        """Block until job ``job_id`` reports one of ``states``."""
+        with self._lock:
+            ok = self._status_event.wait_for(
+                lambda: any(s.job_id == job_id and s.state in states for s in self.trace.statuses), timeout_s)
+            if not ok:
+                return None
+            return next(s for s in reversed(self.trace.statuses) if s.job_id == job_id and s.state in states)
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+
+
+def _series(d: dict[int, float], ticks: np.ndarray) -> np.ndarray:
+    return np.array([d.get(int(k), np.nan) for k in ticks])
+
+
+def grind_window(statuses: list[JobStatus], job_id: str, t_of_tick: dict[int, float]) -> tuple[float, float]:
+    """Start and end (s) of the job's grind phase, from its status events' metrics."""
+    start = end = None
+    for s in statuses:
+        if s.job_id != job_id:
+            continue
+        if start is None and s.state in ("contact", "grind"):
+            start = s.metrics.get("t_s", s.t)
+        if s.state == "grind":
+            end = s.metrics.get("t_s", s.t)
+        if s.state in ("retract", "done") and start is not None and end is not None:
+            end = max(end, s.metrics.get("t_s", s.t))
+            break
+    times = sorted(t_of_tick.values())
+    return (start if start is not None else (times[0] if times else 0.0),
+            end if end is not None else (times[-1] if times else 0.0))
+
+
+def summarize(trace: RunTrace, job_id: str, target_force_n: float, geometry_start_x_m: float,
+              geometry_length_m: float) -> dict:
+    """The run's metrics (see afrg_shared.metrics for the definitions)."""
+    ticks = np.array(sorted(trace.t_of_tick))
+    t = np.array([trace.t_of_tick[int(k)] for k in ticks])
+    measured = _series(trace.measured, ticks)
+    estimate = _series(trace.estimate, ticks)
+    truth = _series(trace.truth_fn, ticks)
+    start, end = grind_window(trace.statuses, job_id, trace.t_of_tick)
+    have = ~np.isnan(measured)
+    step = step_response_metrics(t[have], measured[have], target_force_n, start, end)
+    in_grind = (t >= start) & (t <= end)
+    pairs = in_grind & ~np.isnan(measured) & ~np.isnan(estimate)
+    depth_mm = np.array([])
+    x_mm = np.array([])
+    if trace.last_truth is not None:
+        lt = trace.last_truth
+        depth_mm = np.asarray(lt.depth_mm, dtype=float)
+        x_mm = (lt.depth_x0_m + lt.depth_dx_m * np.arange(depth_mm.size)) * 1e3
+    ground = depth_mm > 0.01 * max(depth_mm.max(initial=0.0), 1e-9)
+    return {
+        "target_force_n": target_force_n,
+        **{k: step[k] for k in ("steady_state_error_n", "force_std_n", "rise_time_s", "overshoot_pct")},
+        "max_true_force_n": float(np.nanmax(truth)) if np.isfinite(truth).any() else float("nan"),
+        "estimate_rmse_n": rmse(estimate[pairs], measured[pairs]) if pairs.any() else float("nan"),
+        "estimate_pairs": int(pairs.sum()),
+        "mean_depth_mm": float(depth_mm[ground].mean()) if ground.any() else 0.0,
+        "depth_line_residual_mm": line_residual_mm(x_mm[ground], depth_mm[ground]) if ground.sum() > 2 else float("nan"),
+        "grind_start_s": start,
+        "grind_end_s": end,
+        "ticks": int(ticks.size),
+    }
+
+
+def plot_report(trace: RunTrace, summary: dict, path) -> None:
+    """PNG: force target/estimate/measured/true over time, and the depth profile along the edge."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ticks = np.array(sorted(trace.t_of_tick))
+    t = np.array([trace.t_of_tick[int(k)] for k in ticks])
+    fig, (ax_f, ax_d) = plt.subplots(2, 1, figsize=(10, 7), constrained_layout=True)
+    ax_f.plot(t, _series(trace.measured, ticks), lw=0.7, label="measured (F/T)")
+    ax_f.plot(t, _series(trace.estimate, ticks), lw=0.9, label="estimate")
+    ax_f.plot(t, _series(trace.truth_fn, ticks), lw=0.7, alpha=0.7, label="true $F_n$")
+    ax_f.axhline(summary["target_force_n"], color="k", ls="--", lw=0.8, label="target")
+    ax_f.axvspan(summary["grind_start_s"], summary["grind_end_s"], color="0.9", zorder=0)
+    ax_f.set_xlabel("time (s)")
+    ax_f.set_ylabel("normal force (N)")
+    ax_f.set_title(f"{summary.get('feedback', '')} feedback: SSE {summary['steady_state_error_n']:.3f} N, "
+                   f"std {summary['force_std_n']:.3f} N, rise {summary['rise_time_s']:.2f} s, "
+                   f"overshoot {summary['overshoot_pct']:.1f} %")
+    ax_f.legend(loc="lower right", fontsize=8)
+    if trace.last_truth is not None:
+        lt = trace.last_truth
+        depth = np.asarray(lt.depth_mm)
+        x = (lt.depth_x0_m + lt.depth_dx_m * np.arange(depth.size)) * 1e3
+        ax_d.plot(x, -depth, color="tab:red")
+        ax_d.set_xlabel("position along the edge (mm)")
+        ax_d.set_ylabel("surface (mm, 0 = original edge)")
+        ax_d.set_title(f"depth profile: mean {summary['mean_depth_mm']:.3f} mm")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

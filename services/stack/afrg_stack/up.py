@@ -1,0 +1,244 @@
+"""``afrg up``: the whole cell on loopback, one grinding job, a summary and a report.
+
+Starts the router and every service as a separate process (``afrg router``, ``robot-sim``,
+``audio``, ``estimator``, ``controller``, ``telemetry``), submits a job through the
+controller's job API, waits for its result, writes ``OUT/summary.json``, ``OUT/report.png`` and
+the rerun recording ``OUT/run.rrd``, then stops every process by PID. Any service can instead be
+an already running one (``--external NAME``): it must join the router endpoint printed at
+start (or given with ``--router-listen``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from afrg_shared.cell import CellGeometry
+from afrg_shared.cli import Command
+from afrg_shared.config import ConfigError, ZenohSettings
+from afrg_shared.keys import CellKeys
+from afrg_shared.messages import FEEDBACK_SOURCES, JOB_KINDS, JobRequest, JobStatus
+from afrg_shared.procs import ManagedProcess, afrg_argv, free_port, wait_for
+from afrg_shared.runtime import query_stats
+from afrg_shared.session import open_session
+
+from .recorder import StreamRecorder, plot_report, summarize
+
+SERVICES = ("robot_sim", "audio", "estimator", "controller", "telemetry")
+TERMINAL_STATES = {"done", "failed", "refused", "stopped"}
+
+
+@dataclass(frozen=True)
+class UpOptions:
+    feedback: str = "acoustic"
+    job: str = "line"
+    target_force_n: float = 3.0
+    duration_s: float = 20.0
+    length_m: float = 0.06
+    feed_rate_m_s: float = 0.002
+    scenario: str | None = None
+    seed: int = 0
+    realtime: bool = False
+    control_rate_hz: float = 100.0
+    out: Path = Path("out/up")
+    rerun_connect: str | None = None
+    router_listen: str | None = None
+    model: str | None = None
+    cell: str = "cell0"
+    external: tuple[str, ...] = ()
+    timeout_s: float = 900.0
+    extra_set: tuple[str, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        if self.feedback not in FEEDBACK_SOURCES:
+            raise ConfigError(f"feedback = {self.feedback!r} is not one of {list(FEEDBACK_SOURCES)}")
+        if self.job not in ("line", "fixed-point"):
+            raise ConfigError(f"job = {self.job!r} is not one of ['line', 'fixed-point']")
+        if not (0.0 < self.target_force_n <= 7.0):
+            raise ConfigError(f"target_force_n = {self.target_force_n} is out of range (0, 7.0]")
+        for name in self.external:
+            if name not in SERVICES:
+                raise ConfigError(f"external = {name!r} is not one of {list(SERVICES)}")
+
+
+def service_argv(name: str, opts: UpOptions, endpoint: str) -> list[str]:
+    """The command line that runs service ``name`` for this run."""
+    common = ["--connect", endpoint, "--cell", opts.cell,
+              "--set", f'time.mode="{"realtime" if opts.realtime else "lockstep"}"',
+              "--set", f"time.control_rate_hz={opts.control_rate_hz}"]
+    if name == "robot_sim":
+        extra = ["--seed", str(opts.seed)]
+        if opts.scenario:
+            extra += ["--scenario", opts.scenario]
+        return afrg_argv("robot-sim", *common, *extra)
+    if name == "audio":
+        return afrg_argv("audio", "--source", "sim", *common)
+    if name == "estimator":
+        kind = "baseline" if opts.feedback == "baseline" else "psdregnet"
+        extra = ["--kind", kind] + (["--model", opts.model] if opts.model else [])
+        return afrg_argv("estimator", *common, *extra)
+    if name == "controller":
+        return afrg_argv("controller", *common, "--set", f'controller.feedback="{opts.feedback}"')
+    if name == "telemetry":
+        extra = ["--save", str(opts.out / "run.rrd")]
+        if opts.rerun_connect:
+            extra += ["--rerun-connect", opts.rerun_connect]
+        return afrg_argv("telemetry", *common, *extra)
+    raise KeyError(name)
+
+
+def health_name(service: str) -> str:
+    return service.replace("_", "-") if service == "robot_sim" else service
+
+
+def run(opts: UpOptions) -> dict:
+    """Run the stack and one job; return the summary (also written to ``opts.out``)."""
+    opts.out.mkdir(parents=True, exist_ok=True)
+    endpoint = opts.router_listen or f"tcp/127.0.0.1:{free_port()}"
+    keys = CellKeys(opts.cell)
+    logs = opts.out / "logs"
+    procs: list[ManagedProcess] = []
+    print(f"afrg up: router endpoint {endpoint}  (outside Zenoh clients can join with --connect {endpoint})")
+    session = None
+    try:
+        procs.append(ManagedProcess("router", afrg_argv("router", "--listen", endpoint, "--cell", opts.cell),
+                                    log_dir=logs))
+        session = open_session(ZenohSettings(mode="client", connect=[endpoint]))
+        for name in SERVICES:
+            if name not in opts.external:
+                procs.append(ManagedProcess(name, service_argv(name, opts, endpoint), log_dir=logs))
+        alive: set[str] = set()
+        token_sub = session.liveliness().declare_subscriber(
+            keys.health_all, lambda s: alive.add(str(s.key_expr).rsplit("/", 1)[-1]), history=True)
+        wanted = {health_name(s) for s in SERVICES}
+        if not wait_for(lambda: wanted <= alive or any(not p.alive() for p in procs), 180.0, 0.1) or not wanted <= alive:
+            dead = [p for p in procs if not p.alive()]
+            detail = "\n".join(f"--- {p.name} (exit {p.popen.returncode}):\n{p.output()[-1500:]}" for p in dead)
+            raise RuntimeError(f"services did not come up: missing {sorted(wanted - alive)}\n{detail}")
+        token_sub.undeclare()
+        print(f"afrg up: services ready: {', '.join(sorted(alive))}")
+
+        recorder = StreamRecorder(session, keys)
+        job_id = f"up-{int(time.time())}"
+        request = JobRequest(seq=1, t=0.0, action="start", job_id=job_id, job=opts.job,
+                             target_force_n=opts.target_force_n, duration_s=opts.duration_s,
+                             length_m=opts.length_m, feed_rate_m_s=opts.feed_rate_m_s)
+        reply = submit(session, keys, request)
+        if reply.state in ("refused", "failed"):
+            raise RuntimeError(f"job refused: {reply.reason}")
+        print(f"afrg up: job {job_id} ({opts.job}, {opts.target_force_n} N, {opts.feedback} feedback) {reply.state}")
+        wall0 = time.monotonic()
+        final = recorder.wait_for_status(job_id, TERMINAL_STATES, opts.timeout_s)
+        wall = time.monotonic() - wall0
+        recorder.close()
+        if final is None:
+            raise RuntimeError(f"job {job_id} did not finish within {opts.timeout_s} s")
+        geometry = CellGeometry()
+        summary = summarize(recorder.trace, job_id, opts.target_force_n, geometry.workpiece_start_x_m,
+                            geometry.workpiece_length_m)
+        sim_stats = query_stats(session, keys, health_name("robot_sim")) or {}
+        times = sorted(recorder.trace.t_of_tick.values())
+        sim_span = (times[-1] - times[0]) if len(times) > 1 else 0.0
+        summary.update({
+            "feedback": opts.feedback,
+            "job": opts.job,
+            "job_state": final.state,
+            "job_reason": final.reason,
+            "seed": opts.seed,
+            "mode": "realtime" if opts.realtime else "lockstep",
+            "realtime_factor": sim_span / wall if wall > 0 else float("nan"),
+            "wall_time_s": wall,
+            "missed_ticks": int(sim_stats.get("missed_ticks", 0)),
+            "invalid_messages": recorder.trace.invalid,
+            "router_endpoint": endpoint,
+        })
+        (opts.out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
+        plot_report(recorder.trace, summary, opts.out / "report.png")
+        return summary
+    finally:
+        if session is not None:
+            session.close()
+        for proc in reversed(procs):  # telemetry flushes its file on SIGTERM
+            proc.stop(timeout_s=15.0)
+
+
+def submit(session, keys: CellKeys, request: JobRequest, timeout_s: float = 10.0) -> JobStatus:
+    """Send a job request to the controller's queryable and return its JobStatus reply."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for reply in session.get(keys.job_control, payload=request.encode(), timeout=2.0):
+            if reply.ok is not None:
+                return JobStatus.decode(reply.ok.payload.to_bytes())
+        time.sleep(0.2)
+    raise RuntimeError(f"no controller answered on {keys.job_control}")
+
+
+def _json_default(value):
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return str(value)
+
+
+def format_summary(s: dict) -> str:
+    rows = [
+        ("feedback", s["feedback"]), ("job", f"{s['job']} -> {s['job_state']} {s['job_reason']}".strip()),
+        ("target force", f"{s['target_force_n']:.2f} N"),
+        ("steady-state error", f"{s['steady_state_error_n']:.3f} N"),
+        ("force std", f"{s['force_std_n']:.3f} N"),
+        ("rise time", f"{s['rise_time_s']:.2f} s"), ("overshoot", f"{s['overshoot_pct']:.1f} %"),
+        ("max true force", f"{s['max_true_force_n']:.2f} N"),
+        ("estimate RMSE", f"{s['estimate_rmse_n']:.3f} N over {s['estimate_pairs']} pairs"),
+        ("mean depth", f"{s['mean_depth_mm']:.3f} mm"),
+        ("real-time factor", f"{s['realtime_factor']:.1f}x ({s['mode']})"),
+        ("ticks / missed", f"{s['ticks']} / {s['missed_ticks']}"),
+    ]
+    return "\n".join(f"  {k:<20} {v}" for k, v in rows)
+
+
+def _run(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="afrg up", description=__doc__.splitlines()[0])
+    p.add_argument("--feedback", choices=FEEDBACK_SOURCES, default="acoustic")
+    p.add_argument("--job", choices=("line", "fixed-point"), default="line")
+    p.add_argument("--target-force-n", type=float, default=3.0)
+    p.add_argument("--duration-s", type=float, default=20.0, help="fixed-point grinding time")
+    p.add_argument("--length-m", type=float, default=0.06, help="line length along the edge")
+    p.add_argument("--feed-rate-m-s", type=float, default=0.002)
+    p.add_argument("--scenario", metavar="FILE", help="simulated cell scenario (TOML)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--realtime", action="store_true", help="wall-clock time instead of lock-step")
+    p.add_argument("--control-rate-hz", type=float, default=100.0)
+    p.add_argument("--out", type=Path, default=Path("out/up"))
+    p.add_argument("--rerun-connect", metavar="URL", help="also stream to a rerun viewer/relay")
+    p.add_argument("--router-listen", metavar="ENDPOINT", help="router endpoint (default: a free loopback port)")
+    p.add_argument("--model", metavar="FILE", help="PSDRegNet model file (default: the shipped one)")
+    p.add_argument("--cell", default="cell0")
+    p.add_argument("--external", action="append", default=[], choices=SERVICES,
+                   help="do not start this service: an instance running elsewhere joins the router")
+    p.add_argument("--timeout-s", type=float, default=900.0)
+    a = p.parse_args(argv)
+    opts = UpOptions(feedback=a.feedback, job=a.job, target_force_n=a.target_force_n, duration_s=a.duration_s,
+                     length_m=a.length_m, feed_rate_m_s=a.feed_rate_m_s, scenario=a.scenario, seed=a.seed,
+                     realtime=a.realtime, control_rate_hz=a.control_rate_hz, out=a.out,
+                     rerun_connect=a.rerun_connect, router_listen=a.router_listen, model=a.model, cell=a.cell,
+                     external=tuple(a.external), timeout_s=a.timeout_s)
+    try:
+        summary = run(opts)
+    except RuntimeError as exc:
+        print(f"afrg up: {exc}", file=sys.stderr)
+        return 1
+    print("afrg up: summary")
+    print(format_summary(summary))
+    print(f"afrg up: wrote {opts.out / 'summary.json'}, {opts.out / 'report.png'}, {opts.out / 'run.rrd'}")
+    return 0 if summary["job_state"] == "done" else 1
+
+
+COMMAND = Command("run the whole cell on loopback and one grinding job (summary, report, rerun recording)", _run)

@@ -1,0 +1,15 @@
+# AFRG telemetry service. Build from the repository root:
+#   docker build -f services/telemetry/Dockerfile -t afrg-telemetry .
+ARG BASE_IMAGE=python:3.11-slim
+FROM ${BASE_IMAGE}
+ARG PIP_FIND_LINKS=/wheels
+# e.g. --build-arg PIP_INSTALL_OPTS=--no-index to install only from docker/wheels (offline builds)
+ARG PIP_INSTALL_OPTS=
+ENV PIP_FIND_LINKS=${PIP_FIND_LINKS} PYTHONUNBUFFERED=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+COPY docker/wheels/ /wheels/
+COPY shared/ /src/shared/
+COPY services/telemetry/ /src/services/telemetry/
+RUN python3 -m venv /opt/afrg && /opt/afrg/bin/pip install --no-cache-dir ${PIP_INSTALL_OPTS} /src/shared /src/services/telemetry \
+    && rm -rf /wheels
+ENV PATH=/opt/afrg/bin:$PATH
+ENTRYPOINT ["afrg"]
