@@ -1,0 +1,130 @@
+"""The audio service adapter: a source in, PSD frames (or raw chunks) out over Zenoh.
+
+``encode`` role: blocks from the source go through :class:`~afrg_audio.stream.PsdFramer` and
+every resulting :class:`PsdFrame` is published on ``afrg/<cell>/audio/psd``. The simulated
+source follows ``time.mode`` (lock-step: one frame per ``AudioChunk`` tick); a file or device
+always runs on its own audio clock. ``publish-raw`` role: a file or device's blocks are
+published as ``AudioChunk`` on ``afrg/<cell>/audio/raw`` so another host encodes them.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Callable
+
+from afrg_shared.messages import AudioChunk
+from afrg_shared.runtime import Service
+
+from .config import AudioServiceConfig
+from .sources import AudioSource, AudioSourceError, BlockSink, DeviceSource, FileSource, parse_source
+from .stream import AudioBlock, PsdFramer, PsdStream
+
+SERVICE_NAME = "audio"
+
+
+class ZenohChunkSource(AudioSource):
+    """``AudioChunk`` messages on ``afrg/<cell>/audio/raw`` (the simulator or a remote mic).
+
+    Payloads that do not decode are dropped and counted by the service runtime.
+    """
+
+    name = "sim"
+
+    def __init__(self, service: Service, sample_rate_hz: int) -> None:
+        super().__init__(sample_rate_hz)
+        self._service = service
+
+    def run(self, on_block: BlockSink, stop: threading.Event) -> None:
+        def on_chunk(chunk: AudioChunk) -> None:
+            on_block(AudioBlock(start_sample=chunk.start_sample, samples=chunk.samples,
+                                sample_rate_hz=chunk.sample_rate_hz, t=chunk.t, tick=chunk.tick,
+                                source=chunk.source))
+
+        self._service.subscribe(self._service.keys.audio_raw, AudioChunk, on_chunk)
+        while not stop.wait(0.2):  # short waits keep signal handlers responsive
+            pass
+
+
+def open_source(config: AudioServiceConfig, service: Service, *, device_backend=None) -> AudioSource:
+    """The source ``audio.source`` names, opened; raises :class:`AudioSourceError`."""
+    a = config.audio
+    kind, arg = parse_source(a.source)
+    block = config.encoder_settings().hop_samples
+    if kind == "sim":
+        return ZenohChunkSource(service, a.sample_rate_hz)
+    if kind == "file":
+        return FileSource(arg, sample_rate_hz=a.sample_rate_hz, block_samples=block, channel=a.channel,
+                          speed=a.replay_speed, loop=a.replay_loop)
+    source = DeviceSource(arg, sample_rate_hz=a.sample_rate_hz, block_samples=block, channel=a.channel,
+                          backend=device_backend)
+    source.open()
+    return source
+
+
+def encoding_sink(config: AudioServiceConfig, service: Service, mode: str) -> tuple[BlockSink, PsdFramer]:
+    """Blocks -> PsdFrames published on audio/psd."""
+    framer = PsdFramer(PsdStream(config.encoder_settings(), max_gap_fill_s=config.audio.max_gap_fill_s), mode)
+    pub = service.publisher(service.keys.audio_psd)
+    lock = threading.Lock()  # the core is single-threaded; Zenoh may call from several threads
+
+    def on_block(block: AudioBlock) -> None:
+        with lock:
+            messages = framer.process(block)
+            problem = framer.last_problem
+        if problem:
+            service.burst_log.warning("audio:block", f"audio block refused: {problem}")
+        for msg in messages:
+            pub.put(msg)
+
+    def stats() -> dict:
+        s = framer.stream.stats
+        return {**vars(s), "filler_frames": framer.filler_frames, "skipped_frames": framer.skipped_frames,
+                "rejected_blocks": framer.rejected_blocks, "encoder_method": framer.stream.encoder.method,
+                "mode": mode}
+
+    service.add_stats("audio", stats)
+    return on_block, framer
+
+
+def raw_sink(service: Service) -> BlockSink:
+    """Blocks -> AudioChunks published on audio/raw (remote microphone host)."""
+    pub = service.publisher(service.keys.audio_raw, express=False)
+    seq = [0]
+
+    def on_block(block: AudioBlock) -> None:
+        seq[0] += 1
+        pub.put(AudioChunk(seq=seq[0], t=max(block.t, 0.0), tick=block.tick, sample_rate_hz=block.sample_rate_hz,
+                           start_sample=block.start_sample, samples=block.samples, source=block.source))
+
+    service.add_stats("audio", lambda: {"raw_chunks": seq[0]})
+    return on_block
+
+
+def main(config: AudioServiceConfig, *, device_backend=None,
+         on_ready: Callable[[Service], None] | None = None) -> int:
+    """Run the audio service until stopped (or until a non-looping file ends). Exit code."""
+    with Service(SERVICE_NAME, config) as svc:
+        try:
+            source = open_source(config, svc, device_backend=device_backend)
+        except AudioSourceError as exc:
+            svc.log.error("%s", exc)
+            return 1
+        with source:
+            if config.audio.role == "publish-raw":
+                sink = raw_sink(svc)
+                what = f"publishing raw audio on {svc.keys.audio_raw}"
+            else:
+                mode = config.time.mode if source.name == "sim" else "realtime"
+                sink, framer = encoding_sink(config, svc, mode)
+                what = (f"encoding ({mode}, {framer.stream.encoder.method} kernel) to {svc.keys.audio_psd}")
+            svc.log.info("source %s: %s", config.audio.source, what)
+            if on_ready is not None:
+                on_ready(svc)
+            try:
+                source.run(sink, svc.stop_event)
+            except AudioSourceError as exc:
+                svc.log.error("%s", exc)
+                return 1
+            if not svc.stop_event.is_set():
+                svc.log.info("source %s ended", config.audio.source)
+    return 0

@@ -1,0 +1,145 @@
+"""The audio service as a separate process over real Zenoh on loopback."""
+
+from __future__ import annotations
+
+import queue
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import soundfile
+
+from afrg_audio.config import AudioServiceConfig
+from afrg_audio.service import main as service_main
+from afrg_shared.config import ZenohSettings, load_config
+from afrg_shared.keys import CellKeys
+from afrg_shared.messages import AudioChunk, PsdFrame
+from afrg_shared.procs import afrg_argv
+from afrg_shared.runtime import query_stats
+from afrg_shared.session import open_session
+
+FS = 96_000
+HOP = 960
+CELL = "audiotest"
+
+
+def tone_chunk(tick: int, x: np.ndarray) -> AudioChunk:
+    """robot_sim's chunk of tick ``tick``: samples [(tick-1)*hop, tick*hop), t of the first one."""
+    if tick == 0:
+        return AudioChunk(seq=0, t=0.0, tick=0, sample_rate_hz=FS, start_sample=0,
+                          samples=np.zeros(0, np.float32))
+    s0 = (tick - 1) * HOP
+    return AudioChunk(seq=tick, t=s0 / FS, tick=tick, sample_rate_hz=FS, start_sample=s0, samples=x[s0:s0 + HOP])
+
+
+class Peer:
+    """The test's side of the network: publish raw audio, collect PSD frames."""
+
+    def __init__(self, endpoint: str, key: str, msg_type) -> None:
+        self.keys = CellKeys(CELL)
+        self.session = open_session(ZenohSettings(connect=[endpoint]))
+        self.received: queue.Queue = queue.Queue()
+        self._sub = self.session.declare_subscriber(
+            key, lambda sample: self.received.put(msg_type.decode(sample.payload.to_bytes())))
+        self.raw = self.session.declare_publisher(self.keys.audio_raw)
+
+    def next(self, timeout_s: float = 5.0):
+        return self.received.get(timeout=timeout_s)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self.raw.undeclare()
+        self.session.close()
+
+
+def wait_until_serving(peer: Peer, timeout_s: float = 30.0) -> None:
+    """Send robot_sim's tick 0 (empty chunk) until the service answers it."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        peer.raw.put(tone_chunk(0, np.zeros(0, np.float32)).encode())
+        try:
+            frame = peer.next(0.2)
+        except queue.Empty:
+            continue
+        assert frame.tick == 0 and frame.gap
+        while not peer.received.empty():  # answers to earlier probes
+            assert peer.received.get().tick == 0
+        return
+    raise AssertionError("the audio service did not answer within the timeout")
+
+
+def test_lockstep_service_answers_every_tick_flags_gaps_and_survives_bad_payloads(endpoint, processes):
+    proc = processes.start("audio", afrg_argv("audio", "--listen", endpoint, "--cell", CELL, "--source", "sim"))
+    peer = Peer(endpoint, CellKeys(CELL).audio_psd, PsdFrame)
+    try:
+        wait_until_serving(peer)
+        t = np.arange(60 * HOP) / FS
+        x = (0.4 * np.sin(2 * np.pi * 470.0 * t)).astype(np.float32)
+        frames = {}
+        lost = 30
+        for tick in range(1, 45):
+            if tick == lost:
+                continue
+            peer.raw.put(tone_chunk(tick, x).encode())
+            frame = peer.next()
+            frames[frame.tick] = frame
+            assert frame.tick == tick  # lock-step: the answer to this chunk, nothing else
+        assert frame.t == pytest.approx((44 * HOP - 1) / FS)
+        assert all(frames[k].gap for k in range(1, 10))  # warm-up: less than a window of audio
+        assert not any(frames[k].gap for k in range(10, lost))
+        assert all(frames[k].gap for k in range(lost + 1, lost + 10))  # windows over the lost chunk
+        assert not any(frames[k].gap for k in range(lost + 10, 45))
+        assert all(int(frames[k].psd.argmax()) == 22 for k in range(10, lost))  # 470 Hz
+
+        # malformed payloads are counted, not fatal
+        nan_chunk = tone_chunk(45, x).to_dict()
+        nan_chunk["samples"]["data"] = np.full(HOP, np.nan, np.float32).tobytes()
+        for payload in (b"\x93not msgpack", msgpack.packb(nan_chunk, use_bin_type=True),
+                        frames[12].encode()):  # the wrong kind on audio/raw
+            peer.raw.put(payload)
+        peer.raw.put(tone_chunk(45, x).encode())
+        assert peer.next().tick == 45 and proc.alive()
+
+        stats = query_stats(peer.session, peer.keys, "audio")
+        assert stats["keys"][peer.keys.audio_raw]["invalid"] == 3
+        assert stats["audio"]["gaps"] == 1 and stats["audio"]["lost_samples"] == HOP
+        assert stats["audio"]["encoder_method"] == "blocks" and stats["audio"]["mode"] == "lockstep"
+    finally:
+        peer.close()
+    assert proc.stop() == 0  # SIGTERM is a clean shutdown
+    assert "stopped" in proc.output()
+
+
+def test_remote_microphone_host_publishes_raw_chunks_from_its_source(endpoint, processes, tmp_path):
+    path = tmp_path / "mic.wav"
+    soundfile.write(path, (0.3 * np.sin(2 * np.pi * 300.0 * np.arange(FS // 5) / FS)).astype(np.float32), FS)
+    proc = processes.start("mic", afrg_argv("audio", "--listen", endpoint, "--cell", CELL, "--source",
+                                            f"file:{path}", "--publish-raw", "--set", "audio.replay_loop=true"))
+    peer = Peer(endpoint, CellKeys(CELL).audio_raw, AudioChunk)
+    try:
+        chunks = [peer.next(30.0)]
+        chunks += [peer.next() for _ in range(30)]
+    finally:
+        peer.close()
+    starts = [c.start_sample for c in chunks]
+    assert np.all(np.diff(starts) == HOP)  # consecutive, no gaps, across the loop point too
+    assert all(c.sample_rate_hz == FS and c.source == "file" and c.samples.size == HOP for c in chunks)
+    dt = np.diff([c.t for c in chunks])
+    assert np.allclose(dt, HOP / FS)  # real-time pacing: audio clock timestamps
+    assert proc.stop() == 0
+
+
+def test_service_without_a_device_exits_with_a_clear_error(caplog):
+    class NoDevices:
+        PortAudioError = RuntimeError
+
+        def query_devices(self, device=None, kind=None):
+            if kind is None:
+                return []
+            raise RuntimeError("Error querying device -1")
+
+    cfg = load_config(AudioServiceConfig, overrides=['audio.source="device"', f'cell="{CELL}"'], env={})
+    with caplog.at_level("ERROR"):
+        assert service_main(cfg, device_backend=NoDevices()) == 1
+    assert "no default audio input device" in caplog.text
