@@ -132,6 +132,23 @@ def _check_bounds(path: str, value: Any, meta: Mapping[str, Any]) -> None:
             raise ConfigError(f"{path} = {value!r} is out of range [{lo_s}, {hi_s}]")
 
 
+def check_settings(obj: Any, prefix: str = "") -> None:
+    """Check every :func:`setting` bound of a config dataclass instance, recursively.
+
+    :func:`load_config` does this while loading; call it from ``__post_init__`` so that a
+    dataclass constructed directly in code is held to the same bounds.
+    """
+    hints = typing.get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        path = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            check_settings(value, f"{path}.")
+            continue
+        _coerce(path, value, hints[f.name], from_text=False)  # type and finiteness
+        _check_bounds(path, value, f.metadata)
+
+
 def _build(cls: type[T], data: Mapping[str, Any], prefix: str, env: Mapping[str, str],
            env_prefix: str, defaults: Any = None) -> T:
     if not isinstance(data, Mapping):

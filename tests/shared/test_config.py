@@ -82,3 +82,13 @@ def test_section_defaults_of_a_derived_config_are_kept():
     assert cfg.zenoh.mode == "router" and cfg.zenoh.listen == ["tcp/127.0.0.1:7447"]
     cfg = load_config(RouterConfig, env={}, overrides=["zenoh.listen=['tcp/127.0.0.1:9999']"])
     assert cfg.zenoh.mode == "router" and cfg.zenoh.listen == ["tcp/127.0.0.1:9999"]
+
+
+def test_check_settings_holds_directly_constructed_dataclasses_to_the_same_bounds():
+    from afrg_shared.config import check_settings
+
+    check_settings(ToolConfig())
+    with pytest.raises(ConfigError, match=r"tool.disc_radius_m = 1.0 is out of range"):
+        check_settings(ToolConfig(tool=ToolSettings(disc_radius_m=1.0)))
+    with pytest.raises(ConfigError, match=r"trials = 'x' must be an integer"):
+        check_settings(ToolSettings(trials="x"))
