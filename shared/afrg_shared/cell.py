@@ -44,3 +44,16 @@ SURFACE_NORMAL = np.array([0.0, 0.0, 1.0])
 def tcp_in_flange(geometry: CellGeometry) -> np.ndarray:
     """Position of the TCP (disc contact point) in the flange (tool0) frame."""
     return np.array([geometry.disc_radius_m, 0.0, geometry.tool_length_m])
+
+
+#: Home joint angles (rad) of the UR5 (example-robot-data URDF, world = its root ``base_link``):
+#: the TCP (tool0 frame + :func:`tcp_in_flange` of the default :class:`CellGeometry`) is 20 mm
+#: above the edge start, at (workpiece_start_x_m + 5 mm, workpiece_y_m, workpiece_top_z_m +
+#: 0.02) = (0.405, 0.20, 0.17) m, in :data:`GRINDING_ROTATION`.
+#: Computed once with Pinocchio 4 (damped least-squares IK on the log6 pose error, converged to
+#: < 1e-10 m / rad) from random starts; of the 8 IK branches we took the elbow-up, wrist-up one
+#: facing the work (pan ~ +22 deg): wrist_2 at 112 deg (far from the wrist singularity at 0/180),
+#: elbow at 134 deg (0.8 rad from its limit), smallest Jacobian singular value 0.17, and the same
+#: branch reaches the whole edge (x up to start + length) down to 2 mm below the top without a
+#: branch switch. tests/controller/test_home_pose.py re-checks this forward kinematics.
+HOME_Q_RAD = (0.38531883, -1.6932899, 2.33193841, -0.63864852, 1.95611516, -1.57079633)

@@ -1,0 +1,121 @@
+"""Typed configuration of the controller (``[controller]`` section of a cell config).
+
+Gains are per-axis vectors in the world frame (x along the edge, y across it, z = the surface
+normal), like ros2_controllers' admittance controller: every vector has a fixed length and
+element bounds that are checked at load, so a bad file fails at start naming the field.
+Only the entries along the selection S (the surface normal) of the admittance vectors and the
+entries along I - S of the position PID vectors act in a force-controlled phase; outside force
+control the normal axis is position controlled with the same PID.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from afrg_shared.cell import CellGeometry
+from afrg_shared.config import ConfigError, RuntimeSettings, section, setting
+from afrg_shared.messages import FEEDBACK_SOURCES
+
+
+def _check_length(name: str, value: tuple, n: int) -> None:
+    if len(value) != n:
+        raise ConfigError(f"controller.{name} = {list(value)!r} must have {n} entries (x, y, z)")
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """The ``controller`` section. Units are in the field names."""
+
+    # --- force feedback
+    feedback: str = setting("ft", choices=FEEDBACK_SOURCES,
+                            help="acoustic (PSDRegNet estimate), baseline (peak tracker) or ft (wrench)")
+    acoustic_estimator: str = setting("psdregnet", help="ForceEstimate.estimator name for feedback=acoustic")
+    baseline_estimator: str = setting("baseline", help="ForceEstimate.estimator name for feedback=baseline")
+    target_force_n: float = setting(3.0, lo=0.1, hi=7.0, help="target of a job that asks for 0 N (no target given)")
+    contact_threshold_n: float = setting(0.5, lo=0.05, hi=5.0,
+                                         help="feedback above this switches approach -> force control")
+    # --- safety (cannot be changed by a job request)
+    force_limit_n: float = setting(7.0, lo=0.5, hi=50.0, help="hard normal-force limit -> retract")
+    force_trip_margin_n: float = setting(0.3, lo=0.0, hi=5.0,
+                                         help="retract once the force exceeds limit - margin, so that "
+                                              "the stopping distance keeps the true force below the limit")
+    watchdog_periods: int = setting(2, lo=1, hi=50,
+                                    help="feedback or robot state older than this many periods -> retract")
+    realtime_watchdog_periods: int = setting(4, lo=1, hi=100,
+                                             help="the same in real-time mode, where arrival jitters")
+    feedback_wait_s: float = setting(0.05, lo=0.0, hi=10.0,
+                                     help="lock-step: how long to wait for a tick's feedback before "
+                                          "answering with the stale one")
+    max_depth_m: float = setting(0.003, lo=0.0, hi=0.05,
+                                 help="TCP may not go deeper than this below the unground top")
+    workspace_edge_margin_m: float = setting(0.03, lo=0.0, hi=0.5, help="x margin beyond the edge ends")
+    workspace_lateral_m: float = setting(0.03, lo=0.001, hi=0.5, help="max |y - edge y| of the TCP")
+    workspace_height_m: float = setting(0.15, lo=0.01, hi=1.0, help="max TCP height above the top")
+    joint_limit_margin_rad: float = setting(0.1, lo=0.0, hi=1.0)
+    max_joint_speed_rad_s: float = setting(1.0, lo=0.01, hi=3.14)
+    max_joint_accel_rad_s2: float = setting(8.0, lo=0.1, hi=100.0)
+    max_tcp_speed_m_s: float = setting(0.1, lo=0.001, hi=1.0)
+    # --- admittance along S: M dv/dt + D v + K x = e_F  (v = velocity into the work)
+    admittance_mass_kg: tuple[float, ...] = setting((10.0, 10.0, 10.0), lo=0.01, hi=1e4)
+    admittance_damping_n_s_m: tuple[float, ...] = setting((2500.0, 2500.0, 2500.0), lo=1.0, hi=1e6)
+    admittance_stiffness_n_m: tuple[float, ...] = setting((0.0, 0.0, 0.0), lo=0.0, hi=1e6)
+    force_integral_gain_m_n_s2: float = setting(4e-4, lo=0.0, hi=1.0,
+                                                help="integral of the force error added to v "
+                                                     "(removes the error a receding surface causes)")
+    force_integral_limit_m_s: float = setting(0.002, lo=0.0, hi=0.05)
+    force_integral_band_n: float = setting(0.3, lo=0.0, hi=10.0,
+                                           help="integrate only while |force error| is below this "
+                                                "(no wind-up during the rise)")
+    # --- position PID along I - S (and along S outside force control)
+    position_kp_1_s: tuple[float, ...] = setting((8.0, 8.0, 8.0), lo=0.0, hi=200.0)
+    position_ki_1_s2: tuple[float, ...] = setting((2.0, 2.0, 0.0), lo=0.0, hi=1000.0)
+    position_kd: tuple[float, ...] = setting((0.0, 0.0, 0.0), lo=0.0, hi=10.0)
+    position_integral_limit_m_s: float = setting(0.005, lo=0.0, hi=0.1)
+    orientation_kp_1_s: float = setting(5.0, lo=0.0, hi=200.0)
+    dls_damping: float = setting(0.02, lo=1e-4, hi=1.0, help="lambda of the damped least squares")
+    # --- motion of the phases
+    safe_height_m: float = setting(0.02, lo=0.002, hi=0.2, help="TCP height above the top for transit")
+    transit_speed_m_s: float = setting(0.03, lo=0.001, hi=0.2)
+    approach_speed_m_s: float = setting(0.003, lo=0.0002, hi=0.02, help="descent speed near the top")
+    approach_fast_speed_m_s: float = setting(0.015, lo=0.0005, hi=0.1, help="descent speed far above")
+    approach_slow_distance_m: float = setting(0.002, lo=0.0, hi=0.05,
+                                              help="slow down this far above the top; contact is only "
+                                                   "accepted below this height (a noisy estimate cannot "
+                                                   "fake a contact in the air)")
+    contact_confirm_periods: int = setting(2, lo=1, hi=50,
+                                           help="consecutive feedback samples above the threshold")
+    retract_speed_m_s: float = setting(0.02, lo=0.001, hi=0.2)
+    settle_band_n: float = setting(0.15, lo=0.01, hi=2.0,
+                                   help="contact -> grind once |target - feedback| is within this")
+    contact_settle_max_s: float = setting(2.0, lo=0.0, hi=30.0)
+    default_point_m: float = setting(0.005, lo=0.0, hi=1.0, help="fixed-point / line start if none given")
+    # --- job metrics
+    metrics_settle_s: float = setting(1.0, lo=0.0, hi=60.0,
+                                      help="steady-state window starts this long after contact")
+    progress_period_s: float = setting(0.5, lo=0.01, hi=60.0, help="progress events, simulated seconds")
+    max_job_duration_s: float = setting(3600.0, lo=1.0, hi=1e5)
+    geometry: CellGeometry = section(CellGeometry)
+
+    def __post_init__(self) -> None:
+        for name in ("admittance_mass_kg", "admittance_damping_n_s_m", "admittance_stiffness_n_m",
+                     "position_kp_1_s", "position_ki_1_s2", "position_kd"):
+            _check_length(name, getattr(self, name), 3)
+        if self.contact_threshold_n >= self.force_limit_n - self.force_trip_margin_n:
+            raise ConfigError(f"controller.contact_threshold_n = {self.contact_threshold_n} must be "
+                              f"below controller.force_limit_n - force_trip_margin_n = "
+                              f"{self.force_limit_n - self.force_trip_margin_n}")
+        if self.default_point_m > self.geometry.workpiece_length_m:
+            raise ConfigError(f"controller.default_point_m = {self.default_point_m} lies beyond the "
+                              f"edge (length {self.geometry.workpiece_length_m} m)")
+
+    @property
+    def feedback_estimator(self) -> str | None:
+        """ForceEstimate.estimator name the feedback must carry (None for ft)."""
+        return {"acoustic": self.acoustic_estimator, "baseline": self.baseline_estimator}.get(self.feedback)
+
+
+@dataclass(frozen=True)
+class ControllerConfig(RuntimeSettings):
+    """Configuration of ``afrg controller``."""
+
+    controller: ControllerSettings = section(ControllerSettings)
