@@ -63,4 +63,4 @@ services:
     <<: *afrg
     image: afrg-shared
     depends_on: [router, robot_sim, audio, estimator, controller]
-    command: ["grind", "--job", "line", "--target-force-n", "${AFRG_TARGET_FORCE_N:-3.0}", "--wait-ready-s", "120"]
+    command: ["grind", "line", "--force", "${AFRG_TARGET_FORCE_N:-3.0}", "--wait-ready", "300", "--timeout", "900"]

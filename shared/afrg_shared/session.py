@@ -25,12 +25,25 @@ def _init_zenoh_logging() -> None:
             _log_ready = True
 
 
+#: Where a peer listens when it is told only whom to connect to (see :func:`zenoh_config`).
+PEER_DEFAULT_LISTEN = "tcp/127.0.0.1:0"
+
+
 def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
-    """Translate our settings into a ``zenoh.Config``."""
+    """Translate our settings into a ``zenoh.Config``.
+
+    Zenoh routes data between peers only over direct peer links (a router introduces them), so a
+    peer that connects but listens nowhere can reach the router and nobody else. Such a peer
+    therefore listens on an ephemeral loopback port; across hosts, set ``zenoh.listen`` to an
+    address the other hosts can reach.
+    """
+    listen = list(settings.listen)
+    if settings.mode == "peer" and settings.connect and not listen:
+        listen = [PEER_DEFAULT_LISTEN]
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(settings.mode))
     conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
-    conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
     return conf
 

@@ -173,3 +173,20 @@ def test_burst_log_writes_one_line_per_interval_and_counts_the_rest():
     now[0] = 6.0
     assert log.warning("k", "bad payload")
     assert lines == ["bad payload", "bad payload (99 similar suppressed)"]
+
+
+def test_peers_that_only_connect_to_a_router_reach_each_other(processes, endpoint):
+    # Zenoh routes between peers over direct links only; the session factory gives such peers
+    # a loopback listener so the router can introduce them.
+    a = open_session(ZenohSettings(connect=[endpoint]))
+    b = open_session(ZenohSettings(connect=[endpoint]))
+    proc = processes.start("router", afrg_argv("router", "--listen", endpoint))
+    try:
+        got = threading.Event()
+        sub = b.declare_subscriber("afrg/cell0/test/peer", lambda s: got.set())
+        assert wait_for(lambda: (a.put("afrg/cell0/test/peer", b"x"), got.is_set())[1], 20.0, 0.2)
+        sub.undeclare()
+    finally:
+        a.close()
+        b.close()
+    assert proc.stop() == 0

@@ -36,6 +36,8 @@ def grind_parser() -> argparse.ArgumentParser:
                         help="points along the edge, metres from its start (line: its start)")
     parser.add_argument("--repetitions", type=int, default=1, help="rounds over the points (trials)")
     parser.add_argument("--job-id", default="", help="name of the job (default: assigned by the controller)")
+    parser.add_argument("--wait-ready", type=float, default=0.0, metavar="S",
+                        help="keep asking for up to S seconds while no controller answers (a stack still starting)")
     parser.add_argument("--timeout", type=float, default=600.0, metavar="S",
                         help="give up waiting for the result after this many wall-clock seconds")
     parser.add_argument("--stop", metavar="JOB_ID", nargs="?", const="", default=None,
@@ -61,7 +63,7 @@ def _run_grind(argv: list[str]) -> int:
     return run_grind(settings, GrindArgs(job=args.job, target_force_n=args.force, duration_s=args.duration,
                                          feed_rate_m_s=args.feed_rate, length_m=args.length, points_m=points,
                                          repetitions=args.repetitions, job_id=args.job_id,
-                                         timeout_s=args.timeout, stop=args.stop, status=args.status,
+                                         timeout_s=args.timeout, ready_timeout_s=args.wait_ready, stop=args.stop, status=args.status,
                                          as_json=args.json))
 
 

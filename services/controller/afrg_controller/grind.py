@@ -26,15 +26,25 @@ class JobClientError(RuntimeError):
     """The controller did not answer (not running, wrong cell or endpoint)."""
 
 
-def request_job(session: zenoh.Session, keys: CellKeys, request: JobRequest, timeout_s: float = 5.0) -> JobStatus:
-    """Send one request to ``keys.job_control`` and return the controller's JobStatus."""
-    for reply in session.get(keys.job_control, payload=request.encode(), timeout=timeout_s):
-        if reply.ok is not None:
-            try:
-                return JobStatus.decode(reply.ok.payload.to_bytes())
-            except MessageError as exc:
-                raise JobClientError(f"the controller answered with an invalid JobStatus: {exc}") from None
-    raise JobClientError(f"no controller answered on {keys.job_control} within {timeout_s:g} s")
+def request_job(session: zenoh.Session, keys: CellKeys, request: JobRequest, timeout_s: float = 5.0,
+                ready_timeout_s: float = 0.0) -> JobStatus:
+    """Send one request to ``keys.job_control`` and return the controller's JobStatus.
+
+    With ``ready_timeout_s`` > 0 the request is repeated while no controller answers, for a
+    stack that is still starting.
+    """
+    deadline = time.monotonic() + ready_timeout_s
+    while True:
+        for reply in session.get(keys.job_control, payload=request.encode(), timeout=timeout_s):
+            if reply.ok is not None:
+                try:
+                    return JobStatus.decode(reply.ok.payload.to_bytes())
+                except MessageError as exc:
+                    raise JobClientError(f"the controller answered with an invalid JobStatus: {exc}") from None
+        if time.monotonic() >= deadline:
+            raise JobClientError(f"no controller answered on {keys.job_control} within "
+                                 f"{max(timeout_s, ready_timeout_s):g} s")
+        time.sleep(0.5)
 
 
 class JobEvents:
@@ -83,6 +93,7 @@ class GrindArgs:
     repetitions: int = 1
     job_id: str = ""
     timeout_s: float = 600.0
+    ready_timeout_s: float = 0.0  # retry while no controller answers, up to this long
     stop: str | None = None
     status: str | None = None
     as_json: bool = False
@@ -119,7 +130,7 @@ def run_grind(settings: RuntimeSettings, args: GrindArgs) -> int:
     with open_session(settings.zenoh) as session:
         events = JobEvents(session, keys)
         try:
-            reply = request_job(session, keys, request)
+            reply = request_job(session, keys, request, ready_timeout_s=args.ready_timeout_s)
         except JobClientError as exc:
             print(f"afrg grind: {exc}", file=sys.stderr)
             return 1

@@ -20,11 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
+from afrg_controller.grind import request_job
 from afrg_shared.cell import CellGeometry
 from afrg_shared.cli import Command
 from afrg_shared.config import ConfigError, ZenohSettings
 from afrg_shared.keys import CellKeys
-from afrg_shared.messages import FEEDBACK_SOURCES, JOB_KINDS, JobRequest, JobStatus
+from afrg_shared.messages import FEEDBACK_SOURCES, JobRequest
 from afrg_shared.procs import ManagedProcess, afrg_argv, free_port, wait_for
 from afrg_shared.runtime import query_stats
 from afrg_shared.session import open_session
@@ -108,9 +109,14 @@ def run(opts: UpOptions) -> dict:
     print(f"afrg up: router endpoint {endpoint}  (outside Zenoh clients can join with --connect {endpoint})")
     session = None
     try:
-        procs.append(ManagedProcess("router", afrg_argv("router", "--listen", endpoint, "--cell", opts.cell),
-                                    log_dir=logs))
-        session = open_session(ZenohSettings(mode="client", connect=[endpoint]))
+        router = ManagedProcess("router", afrg_argv("router", "--listen", endpoint, "--cell", opts.cell),
+                                log_dir=logs)
+        procs.append(router)
+        if not wait_for(lambda: "router listening" in router.output() or not router.alive(), 60.0):
+            raise RuntimeError(f"the router did not start:\n{router.output()[-1500:]}")
+        if not router.alive():
+            raise RuntimeError(f"the router exited:\n{router.output()[-1500:]}")
+        session = open_session(ZenohSettings(connect=[endpoint]))
         for name in SERVICES:
             if name not in opts.external:
                 procs.append(ManagedProcess(name, service_argv(name, opts, endpoint), log_dir=logs))
@@ -130,7 +136,7 @@ def run(opts: UpOptions) -> dict:
         request = JobRequest(seq=1, t=0.0, action="start", job_id=job_id, job=opts.job,
                              target_force_n=opts.target_force_n, duration_s=opts.duration_s,
                              length_m=opts.length_m, feed_rate_m_s=opts.feed_rate_m_s)
-        reply = submit(session, keys, request)
+        reply = request_job(session, keys, request, ready_timeout_s=30.0)
         if reply.state in ("refused", "failed"):
             raise RuntimeError(f"job refused: {reply.reason}")
         print(f"afrg up: job {job_id} ({opts.job}, {opts.target_force_n} N, {opts.feedback} feedback) {reply.state}")
@@ -167,17 +173,6 @@ def run(opts: UpOptions) -> dict:
             session.close()
         for proc in reversed(procs):  # telemetry flushes its file on SIGTERM
             proc.stop(timeout_s=15.0)
-
-
-def submit(session, keys: CellKeys, request: JobRequest, timeout_s: float = 10.0) -> JobStatus:
-    """Send a job request to the controller's queryable and return its JobStatus reply."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        for reply in session.get(keys.job_control, payload=request.encode(), timeout=2.0):
-            if reply.ok is not None:
-                return JobStatus.decode(reply.ok.payload.to_bytes())
-        time.sleep(0.2)
-    raise RuntimeError(f"no controller answered on {keys.job_control}")
 
 
 def _json_default(value):
