@@ -7,10 +7,10 @@ ARG PIP_FIND_LINKS=/wheels
 ARG PIP_INSTALL_OPTS=
 ENV PIP_FIND_LINKS=${PIP_FIND_LINKS} PYTHONUNBUFFERED=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 ENV MUJOCO_GL=egl
-COPY docker/wheels/ /wheels/
 COPY shared/ /src/shared/
 COPY services/robot_sim/ /src/services/robot_sim/
-RUN python3 -m venv /opt/afrg && /opt/afrg/bin/pip install --no-cache-dir ${PIP_INSTALL_OPTS} /src/shared /src/services/robot_sim \
-    && rm -rf /wheels
+# The wheel folder is bind-mounted, not copied: it would stay in a layer of every image.
+RUN --mount=type=bind,source=docker/wheels,target=/wheels \
+    python3 -m venv /opt/afrg && /opt/afrg/bin/pip install --no-cache-dir ${PIP_INSTALL_OPTS} /src/shared /src/services/robot_sim
 ENV PATH=/opt/afrg/bin:$PATH
 ENTRYPOINT ["afrg"]

@@ -75,12 +75,11 @@ class KeyCounters:
 class TypedPublisher(Generic[M]):
     """A Zenoh publisher that encodes messages and counts them."""
 
-    def __init__(self, service: "Service", key: str, express: bool) -> None:
+    def __init__(self, service: "Service", key: str, express: bool, block: bool) -> None:
         self._service = service
         self.key = key
-        self._pub = service.session.declare_publisher(
-            key, congestion_control=zenoh.CongestionControl.BLOCK if not express else zenoh.CongestionControl.DROP,
-            express=express)
+        congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        self._pub = service.session.declare_publisher(key, congestion_control=congestion, express=express)
 
     def put(self, msg: Message) -> None:
         self._pub.put(msg.encode())
@@ -198,8 +197,16 @@ class Service:
 
     # ---------------------------------------------------------------- pub/sub
 
-    def publisher(self, key: str, *, express: bool = True) -> TypedPublisher:
-        pub = TypedPublisher(self, key, express)
+    def publisher(self, key: str, *, express: bool = True, block: bool = False) -> TypedPublisher:
+        """A typed publisher on ``key``.
+
+        ``express`` sends each message at once (no batching: lowest latency). ``block`` makes a
+        full transmit queue wait instead of dropping. Streams default to dropping: a consumer in
+        the control loop is never more than a tick behind, so only a slow bystander (telemetry)
+        can fill a queue, and it must not stall the cell. Zenoh even closes a link whose
+        blocking queue stays full. Use ``block=True`` for rare messages that must arrive.
+        """
+        pub = TypedPublisher(self, key, express, block)
         self._declared.append(pub)
         return pub
 

@@ -49,7 +49,9 @@ def test_recording_holds_every_stream_the_cell_published(recording):
                 fields["tick"] = tick
             session.put(KEY_OF[msg.KIND], dataclasses.replace(msg, **fields).encode())
     session.put(KEYS.force_measured, b"\x00garbage")
-    assert wait_for(lambda: (query_stats(session, KEYS, "telemetry", 0.5) or {}).get("logged") == ticks * 9, 20.0)
+    recorded = 6  # of the 9 kinds: not raw audio, joint commands, job requests
+    assert wait_for(lambda: (query_stats(session, KEYS, "telemetry", 0.5) or {}).get("logged") == ticks * recorded,
+                    20.0)
     stats = query_stats(session, KEYS, "telemetry")
     assert stats["keys"][KEYS.force_measured]["invalid"] == 1
     assert proc.stop() == 0

@@ -88,7 +88,7 @@ def encoding_sink(config: AudioServiceConfig, service: Service, mode: str) -> tu
 
 def raw_sink(service: Service) -> BlockSink:
     """Blocks -> AudioChunks published on audio/raw (remote microphone host)."""
-    pub = service.publisher(service.keys.audio_raw, express=False)
+    pub = service.publisher(service.keys.audio_raw)  # a late chunk is a gap, never a stalled mic
     seq = [0]
 
     def on_block(block: AudioBlock) -> None:

@@ -53,7 +53,7 @@ class ControllerNode:
         self.cmd_seq = 0
         self.estimator_name = self.settings.feedback_estimator
         self.commands = service.publisher(service.keys.robot_command)
-        self.events = service.publisher(service.keys.job_events, express=False)
+        self.events = service.publisher(service.keys.job_events, block=True)
         service.subscribe(service.keys.robot_state, RobotState, self._on_robot_state)
         service.subscribe(service.keys.force_measured, Wrench, self._on_wrench)
         if self.estimator_name is not None:

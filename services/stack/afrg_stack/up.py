@@ -45,7 +45,7 @@ class UpOptions:
     length_m: float = 0.06
     feed_rate_m_s: float = 0.002
     scenario: str | None = None
-    seed: int = 0
+    seed: int | None = None
     realtime: bool = False
     control_rate_hz: float = 100.0
     out: Path = Path("out/up")
@@ -75,9 +75,9 @@ def service_argv(name: str, opts: UpOptions, endpoint: str) -> list[str]:
               "--set", f'time.mode="{"realtime" if opts.realtime else "lockstep"}"',
               "--set", f"time.control_rate_hz={opts.control_rate_hz}"]
     if name == "robot_sim":
-        extra = ["--seed", str(opts.seed)]
-        if opts.scenario:
-            extra += ["--scenario", opts.scenario]
+        extra = ["--scenario", opts.scenario] if opts.scenario else []
+        if opts.seed is not None:
+            extra += ["--set", f"robot_sim.scenario.seed={opts.seed}"]
         return afrg_argv("robot-sim", *common, *extra)
     if name == "audio":
         return afrg_argv("audio", "--source", "sim", *common)
@@ -95,8 +95,24 @@ def service_argv(name: str, opts: UpOptions, endpoint: str) -> list[str]:
     raise KeyError(name)
 
 
+def skipped_services(opts: UpOptions) -> set[str]:
+    """Services this run does without: with F/T feedback and no model, nothing to estimate."""
+    if opts.feedback == "ft" and opts.model is None and not default_model_available():
+        return {"estimator"}
+    return set()
+
+
+def default_model_available() -> bool:
+    try:
+        from afrg_estimator.modelfile import default_model_path
+    except ImportError:
+        return False
+    path = default_model_path()
+    return path is not None and Path(path).exists()
+
+
 def health_name(service: str) -> str:
-    return service.replace("_", "-") if service == "robot_sim" else service
+    return service
 
 
 def run(opts: UpOptions) -> dict:
@@ -117,13 +133,13 @@ def run(opts: UpOptions) -> dict:
         if not router.alive():
             raise RuntimeError(f"the router exited:\n{router.output()[-1500:]}")
         session = open_session(ZenohSettings(connect=[endpoint]))
-        for name in SERVICES:
-            if name not in opts.external:
-                procs.append(ManagedProcess(name, service_argv(name, opts, endpoint), log_dir=logs))
+        started = [s for s in SERVICES if s not in opts.external and s not in skipped_services(opts)]
+        for name in started:
+            procs.append(ManagedProcess(name, service_argv(name, opts, endpoint), log_dir=logs))
         alive: set[str] = set()
         token_sub = session.liveliness().declare_subscriber(
             keys.health_all, lambda s: alive.add(str(s.key_expr).rsplit("/", 1)[-1]), history=True)
-        wanted = {health_name(s) for s in SERVICES}
+        wanted = {health_name(s) for s in SERVICES if s not in skipped_services(opts)}
         if not wait_for(lambda: wanted <= alive or any(not p.alive() for p in procs), 180.0, 0.1) or not wanted <= alive:
             dead = [p for p in procs if not p.alive()]
             detail = "\n".join(f"--- {p.name} (exit {p.popen.returncode}):\n{p.output()[-1500:]}" for p in dead)
@@ -208,7 +224,7 @@ def _run(argv: list[str]) -> int:
     p.add_argument("--length-m", type=float, default=0.06, help="line length along the edge")
     p.add_argument("--feed-rate-m-s", type=float, default=0.002)
     p.add_argument("--scenario", metavar="FILE", help="simulated cell scenario (TOML)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, help="scenario seed (default: the scenario's)")
     p.add_argument("--realtime", action="store_true", help="wall-clock time instead of lock-step")
     p.add_argument("--control-rate-hz", type=float, default=100.0)
     p.add_argument("--out", type=Path, default=Path("out/up"))

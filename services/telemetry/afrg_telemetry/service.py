@@ -38,6 +38,12 @@ class TelemetryConfig(RuntimeSettings):
     telemetry: TelemetrySettings = section(TelemetrySettings)
 
 
+def telemetry_keys(keys) -> list[str]:
+    """The streams the bridge records."""
+    return [keys.audio_psd, keys.force_estimate, keys.force_measured, keys.robot_state, keys.process_truth,
+            keys.job_events]
+
+
 def rerun_binary() -> str:
     """The real rerun executable (not the Python wrapper), so it can be stopped by PID."""
     try:
@@ -94,10 +100,14 @@ def main(config: TelemetryConfig) -> int:
                 with lock:
                     logger.log_health(name, alive)
 
-            svc.subscribe_any(svc.keys.all, on_message)
+            # Raw audio and joint commands are the heaviest streams and show nothing a plot needs
+            # (the PSD and the robot state carry their effect); skipping them keeps the bridge
+            # from competing with the control loop for CPU.
+            for key in telemetry_keys(svc.keys):
+                svc.subscribe_any(key, on_message)
             svc.session.liveliness().declare_subscriber(svc.keys.health_all, on_health, history=True)
             svc.add_stats("logged", lambda: logger.logged)
-            svc.log.info("streaming %s to %s", svc.keys.all, ", ".join(
+            svc.log.info("streaming %s to %s", svc.keys.root, ", ".join(
                 filter(None, [tcfg.save_path, tcfg.connect_url,
                               f"relay on {tcfg.serve_bind}:{tcfg.serve_port}" if tcfg.serve_port else ""])))
             while not svc.wait(tcfg.stats_poll_s):

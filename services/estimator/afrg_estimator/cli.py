@@ -1,0 +1,191 @@
+"""Commands: ``afrg estimator``, ``afrg train`` and ``afrg dataset``. Parsing only; work is elsewhere."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from afrg_shared.cli import Command, config_from_args, service_parser
+from afrg_shared.config import ConfigError, load_config
+
+
+def _toml_str(value: str) -> str:
+    return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+# --------------------------------------------------------------------------------------------
+# afrg estimator
+
+
+def _run_estimator(argv: list[str]) -> int:
+    from afrg_shared.runtime import configure_logging
+
+    from .modelfile import ModelFileError
+    from .service import EstimatorConfig, main
+
+    parser = service_parser("afrg estimator", "Estimate the normal force from PSD frames (PSDRegNet or baseline).")
+    parser.add_argument("--model", metavar="PATH", help="model file written by `afrg train`")
+    parser.add_argument("--kind", choices=("psdregnet", "baseline"), help="which estimator to run")
+    args = parser.parse_args(argv)
+    extra = []
+    if args.model:
+        extra.append(f"estimator.model_path={_toml_str(args.model)}")
+    if args.kind:
+        extra.append(f"estimator.kind={_toml_str(args.kind)}")
+    config = config_from_args(EstimatorConfig, args, extra_overrides=extra)
+    configure_logging(config.log_level)
+    try:
+        return main(config)
+    except (ModelFileError, ValueError) as exc:
+        print(f"afrg estimator: {exc}", file=sys.stderr)
+        return 2
+
+
+COMMAND = Command("force estimator service: PSD frames -> force estimates (psdregnet|baseline)", _run_estimator)
+
+
+# --------------------------------------------------------------------------------------------
+# afrg train
+
+
+def _run_train(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="afrg train", description="Train PSDRegNet (and fit the baseline) "
+                                     "on a recorded dataset; write one model file.")
+    parser.add_argument("--dataset", required=True, metavar="PATH", help="dataset directory (or one trial file)")
+    parser.add_argument("--out", required=True, metavar="MODEL", help="model file to write")
+    parser.add_argument("--config", metavar="FILE", help="TOML file with a [train] section")
+    parser.add_argument("--set", metavar="FIELD=VALUE", action="append", default=[],
+                        help="override a setting, e.g. --set train.epochs=10 (repeatable)")
+    parser.add_argument("--seed", type=int, help="shortcut for --set train.seed=N")
+    parser.add_argument("--threads", type=int, help="intra-op threads (shortcut for train.intra_op_threads)")
+    parser.add_argument("--window-s", type=float, default=0.1, help="encoder window (s); default 0.1")
+    parser.add_argument("--control-rate-hz", type=float, default=100.0, help="encoder frame rate; default 100")
+    parser.add_argument("--f-start-hz", type=float, default=250.0, help="first PSD bin (Hz); default 250")
+    parser.add_argument("--n-bins", type=int, default=35, help="PSD bins; default 35")
+    parser.add_argument("--stack-len", type=int, default=40, help="frames per stack (n); default 40")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    overrides = list(args.set)
+    if args.seed is not None:
+        overrides.append(f"train.seed={args.seed}")
+    if args.threads is not None:
+        overrides.append(f"train.intra_op_threads={args.threads}")
+    from .train import TrainConfig
+
+    config = load_config(TrainConfig, file=args.config, overrides=overrides)
+
+    from .dataset import DatasetError, trial_files, read_trial
+    from .modelfile import ModelFileError
+    from .train import stacks_from_dataset, train_and_save
+
+    try:
+        from afrg_audio.encoder import EncoderSettings
+    except ImportError as exc:
+        print(f"afrg train: the audio encoder (afrg_audio.encoder) is not available: {exc}", file=sys.stderr)
+        return 2
+    try:
+        first = read_trial(trial_files(args.dataset)[0])
+        encoder = EncoderSettings(sample_rate_hz=first.audio_sample_rate_hz, window_s=args.window_s,
+                                  control_rate_hz=args.control_rate_hz, f_start_hz=args.f_start_hz,
+                                  n_bins=args.n_bins)
+        stacks = stacks_from_dataset(args.dataset, encoder, args.stack_len)
+        print(f"afrg train: {len(stacks)} stacks from {len(stacks.trial_names)} trials", file=sys.stderr)
+        path, result = train_and_save(stacks, args.out, encoder, config.train, progress=not args.no_progress,
+                                      extra_metadata={"dataset_path": str(args.dataset)})
+    except (DatasetError, ModelFileError, ValueError) as exc:
+        print(f"afrg train: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {path}: train loss {result.final_train_loss:.4f}, val loss {result.final_val_loss:.4f} "
+          f"(z-scored MSE), {result.seconds:.1f} s")
+    return 0
+
+
+TRAIN_COMMAND = Command("train PSDRegNet with the paper's settings on a dataset; write a model file", _run_train)
+
+
+# --------------------------------------------------------------------------------------------
+# afrg dataset
+
+
+def _run_dataset(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="afrg dataset", description="Labelled grinding datasets.")
+    sub = parser.add_subparsers(dest="action", required=True)
+    imp = sub.add_parser("import", help="import a real recording: WAV + CSV (timestamp_s,force_n)")
+    imp.add_argument("--wav", required=True, metavar="FILE")
+    imp.add_argument("--force-csv", required=True, metavar="FILE")
+    imp.add_argument("--out", required=True, metavar="PATH", help="dataset directory (created if missing)")
+    imp.add_argument("--name", help="trial name (default: the WAV file's stem)")
+    imp.add_argument("--audio-start-s", type=float, default=0.0,
+                     help="time of the first WAV sample on the CSV clock (default 0)")
+    imp.add_argument("--channel", type=int, default=0, help="WAV channel of the contact microphone")
+    imp.add_argument("--target-force-n", type=float, default=float("nan"))
+    info = sub.add_parser("info", help="list the trials of a dataset")
+    info.add_argument("path")
+    sub.add_parser("collect", help="collect the paper's dataset on the simulated cell (not available yet)")
+    args = parser.parse_args(argv)
+
+    from .dataset import DatasetError, import_recording, iter_trials
+
+    try:
+        if args.action == "import":
+            path = import_recording(args.wav, args.force_csv, args.out, name=args.name,
+                                    audio_start_time_s=args.audio_start_s, channel=args.channel,
+                                    target_force_n=args.target_force_n)
+            print(f"wrote {path}")
+            return 0
+        if args.action == "info":
+            total = 0.0
+            for t in iter_trials(args.path):
+                total += t.duration_s
+                print(f"{t.name:<24} {t.mode:<12} target {t.target_force_n:5.2f} N  {t.duration_s:7.2f} s  "
+                      f"{t.audio_sample_rate_hz} Hz  {t.force_t_s.size} force samples")
+            print(f"total {total:.1f} s")
+            return 0
+    except DatasetError as exc:
+        print(f"afrg dataset {args.action}: {exc}", file=sys.stderr)
+        return 2
+    print("afrg dataset collect: not implemented yet; it drives the simulator and the F/T controller, "
+          "which are still being written. Import real recordings with `afrg dataset import`.",
+          file=sys.stderr)
+    return 2
+
+
+DATASET_COMMAND = Command("labelled datasets: import a WAV + force CSV, list trials (collect: coming)", _run_dataset)
+
+# --------------------------------------------------------------------------------------------
+# afrg evaluate
+
+
+def _run_evaluate(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="afrg evaluate", description="PSDRegNet vs the baseline on held-out "
+                                     "trials: RMSE/MAE/bias, per-level RMSE, the paper's three plots, metrics.json.")
+    parser.add_argument("--out", required=True, metavar="DIR")
+    parser.add_argument("--model", required=True, metavar="MODEL")
+    parser.add_argument("--dataset", metavar="DIR", help="recorded held-out trials (e.g. a real recording)")
+    parser.add_argument("--scenario", metavar="FILE", help="simulate held-out trials (not available yet)")
+    parser.add_argument("--seed", type=int, help="seed of the simulated held-out trials (not available yet)")
+    parser.add_argument("--no-plots", action="store_true")
+    args = parser.parse_args(argv)
+    if not args.dataset:
+        print("afrg evaluate: simulated held-out trials (--scenario/--seed) need the simulator and the controller, "
+              "which are not available yet; pass --dataset DIR with recorded held-out trials.", file=sys.stderr)
+        return 2
+
+    from .dataset import DatasetError
+    from .evaluate import evaluate_dataset, format_summary
+    from .modelfile import ModelFileError
+
+    try:
+        summary = evaluate_dataset(args.model, args.dataset, args.out, plots=not args.no_plots)
+    except (DatasetError, ModelFileError, ValueError) as exc:
+        print(f"afrg evaluate: {exc}", file=sys.stderr)
+        return 2
+    print(format_summary(summary))
+    print(f"wrote {args.out}/metrics.json")
+    return 0
+
+
+EVALUATE_COMMAND = Command("evaluate PSDRegNet and the baseline on held-out trials (metrics.json + plots)",
+                           _run_evaluate)
+
+__all__ = ["EVALUATE_COMMAND", "COMMAND", "TRAIN_COMMAND", "DATASET_COMMAND", "ConfigError"]

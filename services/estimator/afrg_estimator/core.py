@@ -1,0 +1,124 @@
+"""Streaming estimator core: one PSD frame in, one ``(force_n, valid)`` out. No Zenoh here.
+
+:class:`PsdRegNetEstimator` keeps the last ``n`` frames as the columns of a ``(F, n)`` stack
+(oldest first) and runs PSDRegNet on it per frame. It reports ``valid = False`` until the stack
+is full, and again after a gap (a frame flagged ``gap``, or a tick that does not follow the
+previous one), until ``n`` clean frames have refilled the stack: an estimate from a stack that
+mixes audio from before and after a gap would be a guess.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from .modelfile import ModelBundle
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One estimate; ``force_n`` is 0.0 and meaningless when ``valid`` is false."""
+
+    force_n: float
+    valid: bool
+
+
+class StreamingEstimator(Protocol):
+    """What the service needs of an estimator (PSDRegNet and the baseline both provide it)."""
+
+    name: str
+
+    def reset(self) -> None: ...
+
+    def step(self, psd: np.ndarray, gap: bool = False, tick: int | None = None) -> Estimate: ...
+
+
+def set_intra_op_threads(n: int) -> None:
+    """Use ``n`` intra-op threads in this process (``0`` keeps torch's default)."""
+    if n < 0:
+        raise ValueError(f"intra-op threads must be >= 0, got {n}")
+    if n and torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+
+
+class PsdRegNetEstimator:
+    """PSDRegNet over a rolling stack of PSD frames.
+
+    Parameters
+    ----------
+    bundle:
+        A loaded model file (:func:`afrg_estimator.modelfile.load_model`).
+    warmup_runs:
+        Forward passes on a dummy stack at construction, so the first real frame does not pay
+        for lazy allocations and kernel selection.
+    """
+
+    name = "psdregnet"
+
+    def __init__(self, bundle: ModelBundle, warmup_runs: int = 20) -> None:
+        self.bundle = bundle
+        self.net = bundle.net.eval()
+        for p in self.net.parameters():
+            p.requires_grad_(False)
+        self.n_bins = bundle.n_bins
+        self.stack_len = bundle.stack_len
+        self._mean = float(bundle.label_mean_n)
+        self._std = float(bundle.label_std_n)
+        # (1, 1, F, n) tensor sharing memory with the numpy stack: no copy per frame
+        self._stack = np.zeros((self.n_bins, self.stack_len), dtype=np.float32)
+        self._input = torch.from_numpy(self._stack).view(1, 1, self.n_bins, self.stack_len)
+        self._filled = 0
+        self._last_tick: int | None = None
+        self.warmup(warmup_runs)
+
+    def warmup(self, runs: int) -> None:
+        with torch.inference_mode():
+            for _ in range(max(0, runs)):
+                self.net(self._input)
+
+    def reset(self) -> None:
+        self._filled = 0
+        self._last_tick = None
+
+    @property
+    def filled(self) -> int:
+        """Clean frames in the stack (``stack_len`` when full)."""
+        return self._filled
+
+    def step(self, psd: np.ndarray, gap: bool = False, tick: int | None = None) -> Estimate:
+        """Push one frame; estimate once the stack holds ``stack_len`` clean frames."""
+        psd = np.asarray(psd, dtype=np.float32)
+        if psd.shape != (self.n_bins,):
+            raise ValueError(f"a PSD frame must have shape ({self.n_bins},), got {psd.shape}")
+        if not np.all(np.isfinite(psd)):
+            raise ValueError("a PSD frame contains NaN or Inf")
+        jumped = tick is not None and self._last_tick is not None and tick != self._last_tick + 1
+        if gap or jumped:
+            self.reset()
+        self._last_tick = tick
+        if gap:
+            return Estimate(0.0, False)
+        self._stack[:, :-1] = self._stack[:, 1:]  # numpy handles the overlapping copy
+        self._stack[:, -1] = psd
+        self._filled = min(self._filled + 1, self.stack_len)
+        if self._filled < self.stack_len:
+            return Estimate(0.0, False)
+        with torch.inference_mode():
+            z = float(self.net(self._input)[0])
+        return Estimate(z * self._std + self._mean, True)
+
+
+def make_estimator(kind: str, bundle: ModelBundle) -> StreamingEstimator:
+    """The estimator of ``kind`` (``psdregnet`` or ``baseline``) from one model file."""
+    if kind == "psdregnet":
+        return PsdRegNetEstimator(bundle)
+    if kind == "baseline":
+        from .baseline import PeakTrackingEstimator
+
+        if not bundle.baseline:
+            raise ValueError(f"model file {bundle.path} holds no fitted baseline")
+        return PeakTrackingEstimator.from_dict(bundle.baseline)
+    raise ValueError(f"estimator kind {kind!r} must be psdregnet or baseline")

@@ -1,0 +1,168 @@
+"""The scenario of one simulated grinding run: a TOML file of physical facts, not code.
+
+A scenario names the workpiece material, the disc's state, the acoustic conditions and the
+seed; every other physical parameter has a calibrated default (see docs/robot_sim.md for the
+values and why they were chosen) and may be overridden in its section::
+
+    material = "sus304"
+    disc_sharpness = 1.0
+    ambient_noise_db = 85.0
+    mic_gain_db = -6.0
+    seed = 7
+
+    [tool]
+    stall_torque_nm = 0.07
+
+    [materials.sus304]
+    specific_energy_j_mm3 = 400.0
+
+The top-level ``ambient_noise_db`` and ``mic_gain_db`` are the ones to set: they are copied into
+the ``[microphone]`` section, overriding whatever it says.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+from afrg_shared.cell import CellGeometry
+from afrg_shared.config import ConfigError, load_config, section, setting
+from afrg_shared.ur5 import MAX_JOINT_SPEED_RAD_S
+
+from .sound import MicrophoneSettings
+
+MATERIALS = ("aa6061", "sus304")
+
+
+@dataclass(frozen=True)
+class ToolSettings:
+    """Rotary tool (Dremel 200-like, 125 W universal motor) and its disc drive train."""
+
+    no_load_speed_rad_s: float = setting(3665.0, lo=100.0, hi=10000.0,
+                                         help="omega_0 of the linear motor curve (35,000 rpm)")
+    stall_torque_nm: float = setting(0.07, lo=1e-3, hi=1.0, help="tau_s of the linear motor curve")
+    rotor_inertia_kg_m2: float = setting(3e-6, lo=1e-7, hi=1e-3, help="rotor + collet + disc J")
+    coulomb_friction_nm: float = setting(3e-4, lo=0.0, hi=0.05, help="bearing/brush friction")
+    viscous_friction_nm_s_rad: float = setting(1e-7, lo=0.0, hi=1e-4, help="windage, per rad/s")
+    ripple_fraction: float = setting(0.05, lo=0.0, hi=0.5,
+                                     help="torque ripple amplitude as a fraction of motor torque")
+    ripple_frequency_hz: float = setting(100.0, lo=0.0, hi=1000.0, help="twice the mains frequency")
+    running_at_start: bool = setting(True, help="the tool spins at its no-load speed at reset")
+
+
+@dataclass(frozen=True)
+class ContactSettings:
+    """Compliant contact of the disc periphery with the current surface of the edge."""
+
+    stiffness_n_m: float = setting(20000.0, lo=1000.0, hi=1e6,
+                                   help="tool/bracket stiffness k_c (20 N/mm)")
+    damping_s_m: float = setting(5.0, lo=0.0, hi=1000.0,
+                                 help="Hunt-Crossley damping: F = k d (1 + damping * d')")
+    process_substep_s: float = setting(0.005, lo=1e-5, hi=0.01,
+                                       help="largest step of the tool/contact/removal dynamics")
+
+
+@dataclass(frozen=True)
+class MaterialSettings:
+    """Grinding behaviour of the disc on one workpiece material."""
+
+    specific_energy_j_mm3: float = setting(280.0, lo=1.0, hi=1e5,
+                                           help="u: friction work per removed volume")
+    mu_sharp: float = setting(0.45, lo=0.01, hi=2.0, help="F_t/F_n of a new disc")
+    mu_worn: float = setting(0.25, lo=0.01, hi=2.0, help="F_t/F_n of a fully worn disc")
+    wear_work_j: float = setting(5e5, lo=1.0, hi=1e12,
+                                 help="friction work that lowers sharpness by a factor e")
+
+    def __post_init__(self) -> None:
+        if self.mu_worn > self.mu_sharp:
+            raise ConfigError(f"mu_worn = {self.mu_worn} must not exceed mu_sharp = {self.mu_sharp}")
+
+
+def _aa6061() -> MaterialSettings:
+    return MaterialSettings(specific_energy_j_mm3=280.0, mu_sharp=0.45, mu_worn=0.25, wear_work_j=5e5)
+
+
+def _sus304() -> MaterialSettings:
+    # Harder, work-hardening steel: more energy per volume and the disc dulls ~100x faster
+    # (docs/robot_sim.md: five 30 s trials at 4 N take mu from 0.55 to ~0.33).
+    return MaterialSettings(specific_energy_j_mm3=320.0, mu_sharp=0.55, mu_worn=0.3, wear_work_j=4000.0)
+
+
+@dataclass(frozen=True)
+class Materials:
+    aa6061: MaterialSettings = section(_aa6061)
+    sus304: MaterialSettings = section(_sus304)
+
+
+@dataclass(frozen=True)
+class FtSensorSettings:
+    """Wrist force/torque sensor (Axia80-like), sampled at its own rate."""
+
+    rate_hz: float = setting(500.0, lo=1.0, hi=10000.0)
+    force_noise_n: float = setting(0.07, lo=0.0, hi=5.0, help="white noise sigma per axis")
+    torque_noise_nm: float = setting(0.003, lo=0.0, hi=1.0)
+    force_range_n: float = setting(200.0, lo=1.0, hi=1000.0, help="readings saturate here (Axia80-M20)")
+    torque_range_nm: float = setting(8.0, lo=0.1, hi=100.0)
+
+
+@dataclass(frozen=True)
+class ArmSettings:
+    """UR5 joint servos: an integrated velocity reference tracked by a PD loop with velocity
+    feed-forward (like speedj), reflected gear inertia, speed and position limits."""
+
+    servo_bandwidth_hz: float = setting(15.0, lo=1.0, hi=60.0)
+    servo_damping_ratio: float = setting(1.0, lo=0.1, hi=5.0)
+    armature_kg_m2: list[float] = setting(default_factory=lambda: [1.0, 1.0, 0.6, 0.2, 0.2, 0.2],
+                                          lo=1e-3, hi=100.0, help="reflected rotor inertia per joint")
+    max_joint_speed_rad_s: float = setting(MAX_JOINT_SPEED_RAD_S, lo=0.01, hi=2 * math.pi)
+    physics_timestep_s: float = setting(0.002, lo=1e-4, hi=0.005, help="largest MuJoCo step")
+    apply_contact_force: bool = setting(True, help="the contact wrench loads the arm's servos")
+
+    def __post_init__(self) -> None:
+        if len(self.armature_kg_m2) != 6:
+            raise ConfigError(f"arm.armature_kg_m2 must have 6 entries, got {len(self.armature_kg_m2)}")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything that defines a simulated run; same scenario and commands give the same run."""
+
+    material: str = setting("aa6061", choices=MATERIALS)
+    disc_sharpness: float = setting(1.0, lo=0.0, hi=1.0, help="1 = new disc, 0 = fully worn")
+    ambient_noise_db: float = setting(85.0, lo=0.0, hi=130.0,
+                                      help="factory ambient level, dB(A); 0 turns ambient off")
+    mic_gain_db: float = setting(0.0, lo=-60.0, hi=60.0, help="uncalibrated mic placement gain")
+    seed: int = setting(0, lo=0, hi=2**63 - 1)
+    geometry: CellGeometry = section(CellGeometry)
+    tool: ToolSettings = section(ToolSettings)
+    contact: ContactSettings = section(ContactSettings)
+    materials: Materials = section(Materials)
+    ft_sensor: FtSensorSettings = section(FtSensorSettings)
+    arm: ArmSettings = section(ArmSettings)
+    microphone: MicrophoneSettings = section(MicrophoneSettings)
+
+    def __post_init__(self) -> None:
+        if self.material not in MATERIALS:
+            raise ConfigError(f"material = {self.material!r} is not one of {list(MATERIALS)}")
+        mic = self.microphone
+        if (getattr(mic, "ambient_noise_db", None), getattr(mic, "mic_gain_db", None)) != \
+                (self.ambient_noise_db, self.mic_gain_db):
+            object.__setattr__(self, "microphone", dataclasses.replace(
+                mic, ambient_noise_db=self.ambient_noise_db, mic_gain_db=self.mic_gain_db))
+
+    @property
+    def material_settings(self) -> MaterialSettings:
+        """The grinding parameters of this scenario's material."""
+        return getattr(self.materials, self.material)
+
+
+def load_scenario(path: str | os.PathLike | None = None, *, data: Mapping[str, Any] | None = None,
+                  overrides: tuple[str, ...] | list[str] = ()) -> Scenario:
+    """Read and validate a scenario TOML file (or ``data``); ``overrides`` are ``a.b=value``.
+
+    Raises :class:`afrg_shared.config.ConfigError` naming the bad field.
+    """
+    return load_config(Scenario, file=path, data=data, overrides=overrides, env={})

@@ -1,0 +1,64 @@
+"""The streaming PSDRegNet core: stack handling, validity, gaps, and the same numbers as batch."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from afrg_estimator.core import PsdRegNetEstimator, make_estimator
+from afrg_estimator.modelfile import load_model
+
+
+def _frames(n, seed=0):
+    return np.random.default_rng(seed).random((n, 35)).astype(np.float32)
+
+
+def test_invalid_until_the_stack_is_full_then_valid(random_model_file):
+    est = PsdRegNetEstimator(load_model(random_model_file))
+    out = [est.step(f, tick=i) for i, f in enumerate(_frames(45))]
+    assert [o.valid for o in out] == [False] * 39 + [True] * 6
+    assert all(o.force_n == 0.0 for o in out[:39])
+
+
+def test_estimate_equals_the_network_on_the_stacked_frames(random_model_file):
+    bundle = load_model(random_model_file)
+    est = PsdRegNetEstimator(bundle)
+    frames = _frames(60)
+    outs = [est.step(f) for f in frames]
+    X = np.stack([frames[k - 39 : k + 1].T for k in (39, 50, 59)])
+    with torch.no_grad():
+        z = bundle.net(torch.from_numpy(X)).numpy()
+    expected = z * bundle.label_std_n + bundle.label_mean_n
+    got = [outs[k].force_n for k in (39, 50, 59)]
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_a_gap_or_a_tick_jump_invalidates_until_the_stack_is_refilled(random_model_file):
+    est = PsdRegNetEstimator(load_model(random_model_file))
+    frames = _frames(200)
+    for i in range(40):
+        assert est.step(frames[i], tick=i).valid == (i == 39)
+    assert not est.step(frames[40], gap=True, tick=40).valid
+    after_gap = [est.step(frames[41 + k], tick=41 + k).valid for k in range(40)]
+    assert after_gap == [False] * 39 + [True]
+    assert not est.step(frames[100], tick=90).valid  # ticks 81..89 never arrived
+    assert est.filled == 1
+
+
+def test_bad_frames_are_rejected_with_a_clear_error(random_model_file):
+    est = PsdRegNetEstimator(load_model(random_model_file))
+    with pytest.raises(ValueError, match="shape"):
+        est.step(np.zeros(34, np.float32))
+    bad = np.zeros(35, np.float32)
+    bad[2] = np.inf
+    with pytest.raises(ValueError, match="NaN or Inf"):
+        est.step(bad)
+
+
+def test_both_kinds_come_from_one_model_file(random_model_file):
+    bundle = load_model(random_model_file)
+    assert make_estimator("psdregnet", bundle).name == "psdregnet"
+    assert make_estimator("baseline", bundle).name == "baseline"
+    with pytest.raises(ValueError, match="psdregnet or baseline"):
+        make_estimator("oracle", bundle)
