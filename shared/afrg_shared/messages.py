@@ -438,7 +438,9 @@ class ForceEstimate(Message):
 
 @dataclass(frozen=True, kw_only=True)
 class Wrench(Message):
-    """F/T sensor wrench in the tool frame; ``force_n[2]`` is along the tool axis (the normal)."""
+    """F/T sensor wrench in the sensor (flange, ``tool0``) frame. Use ``normal_force_n`` for the
+    force pressing the tool into the work: which flange axis carries it depends on the tool pose
+    (in the simulated cell's grinding orientation it is flange -x)."""
 
     KIND: ClassVar[str] = "wrench"
     tick: int = i64(0, 2**63 - 1)
@@ -482,7 +484,7 @@ class ProcessTruth(Message):
     ft_true_n: float = f64(-MAX_FORCE_N, MAX_FORCE_N)
     in_contact: bool = boolean()
     removed_volume_mm3: float = f64(0.0, None)
-    depth_x0_m: float = f64(-10.0, 10.0)  # edge coordinate of depth_mm[0]
+    depth_x0_m: float = f64(-10.0, 10.0)  # world x (m) of the centre of depth_mm[0]
     depth_dx_m: float = f64(1e-7, 1.0)
     depth_mm: np.ndarray = array("<f4", (None,), lo=-1e3, hi=1e3, max_items=1 << 20)
 

@@ -54,6 +54,7 @@ class UpOptions:
     model: str | None = None
     cell: str = "cell0"
     external: tuple[str, ...] = ()
+    service_listen: str | None = None
     timeout_s: float = 900.0
     extra_set: tuple[str, ...] = field(default=())
 
@@ -72,6 +73,7 @@ class UpOptions:
 def service_argv(name: str, opts: UpOptions, endpoint: str) -> list[str]:
     """The command line that runs service ``name`` for this run."""
     common = ["--connect", endpoint, "--cell", opts.cell,
+              *(["--listen", opts.service_listen] if opts.service_listen else []),
               "--set", f'time.mode="{"realtime" if opts.realtime else "lockstep"}"',
               "--set", f"time.control_rate_hz={opts.control_rate_hz}"]
     if name == "robot_sim":
@@ -232,6 +234,9 @@ def _run(argv: list[str]) -> int:
     p.add_argument("--router-listen", metavar="ENDPOINT", help="router endpoint (default: a free loopback port)")
     p.add_argument("--model", metavar="FILE", help="PSDRegNet model file (default: the shipped one)")
     p.add_argument("--cell", default="cell0")
+    p.add_argument("--service-listen", metavar="ENDPOINT",
+                   help="where the started services listen for peer links (default an ephemeral loopback "
+                        "port; across hosts give an address the other hosts reach, e.g. tcp/10.0.0.5:0)")
     p.add_argument("--external", action="append", default=[], choices=SERVICES,
                    help="do not start this service: an instance running elsewhere joins the router")
     p.add_argument("--timeout-s", type=float, default=900.0)
@@ -240,7 +245,7 @@ def _run(argv: list[str]) -> int:
                      length_m=a.length_m, feed_rate_m_s=a.feed_rate_m_s, scenario=a.scenario, seed=a.seed,
                      realtime=a.realtime, control_rate_hz=a.control_rate_hz, out=a.out,
                      rerun_connect=a.rerun_connect, router_listen=a.router_listen, model=a.model, cell=a.cell,
-                     external=tuple(a.external), timeout_s=a.timeout_s)
+                     external=tuple(a.external), service_listen=a.service_listen, timeout_s=a.timeout_s)
     try:
         summary = run(opts)
     except RuntimeError as exc:
