@@ -45,6 +45,13 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+    # Zenoh's defaults (2 batches per queue, drop after 1 ms) lose lock-step messages whenever a
+    # busy 2-core machine deschedules the transmit task for a moment. A deeper queue and a
+    # longer wait make drops mean "this consumer is really behind", which only a bystander can be.
+    conf.insert_json5("transport/link/tx/queue/size", json.dumps(
+        {name: 16 for name in ("control", "real_time", "interactive_high", "interactive_low", "data_high",
+                               "data", "data_low", "background")}))
+    conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", "5000")
     return conf
 
 

@@ -95,7 +95,7 @@ def test_lockstep_over_zenoh_gives_the_in_process_trajectory(processes, endpoint
         remote_state = peer.received["state"][tick]
         assert np.array_equal(remote_state.q_rad, obs.robot_state.q_rad), tick
         assert np.array_equal(remote_state.tcp_pos_m, obs.robot_state.tcp_pos_m)
-        assert np.array_equal(peer.received["wrench"][tick].force_n, obs.wrench.force_n)
+        assert np.array_equal(peer.received["wrench"][tick].force_n, obs.wrench.force_n), (tick, peer.received["wrench"][tick].force_n, obs.wrench.force_n)
         assert peer.received["truth"][tick].fn_true_n == obs.truth.fn_true_n
         assert np.array_equal(peer.received["truth"][tick].depth_mm, obs.truth.depth_mm)
         assert np.array_equal(peer.received["audio"][tick].samples, obs.audio.samples)

@@ -1,0 +1,129 @@
+"""``afrg bench stack``: the full stack as separate processes on loopback.
+
+Three figures:
+
+- **lock-step real-time factor** at 100 Hz: simulated seconds per wall second while a job runs
+  (robot_sim's tick counter sampled over the run);
+- **end-to-end latency**: from a PSD frame's arrival at an observer process to the arrival of
+  the joint command of the same tick (the estimator and controller hops in between);
+- **real-time missed periods** at 500 Hz: robot_sim's late-period count over a long real-time
+  run (target < 0.1 % over 10 minutes: ``--realtime-s 600``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from pathlib import Path
+import tempfile
+
+from afrg_shared.bench import format_table, percentiles, report
+from afrg_shared.config import ZenohSettings
+from afrg_shared.keys import CellKeys
+from afrg_shared.messages import JobRequest
+from afrg_shared.procs import ManagedProcess, afrg_argv, free_port, wait_for
+from afrg_shared.runtime import query_stats
+from afrg_shared.session import open_session
+
+from .up import UpOptions, service_argv
+
+LOOP_SERVICES = ("robot_sim", "audio", "estimator", "controller")
+
+
+def _start_stack(opts: UpOptions, logs: Path, services=LOOP_SERVICES):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    procs = [ManagedProcess("router", afrg_argv("router", "--listen", endpoint), log_dir=logs)]
+    if not wait_for(lambda: "router listening" in procs[0].output(), 60.0):
+        raise RuntimeError("router did not start")
+    procs += [ManagedProcess(s, service_argv(s, opts, endpoint), log_dir=logs) for s in services]
+    session = open_session(ZenohSettings(connect=[endpoint]))
+    keys = CellKeys(opts.cell)
+    for s in services:
+        if not wait_for(lambda: query_stats(session, keys, s, 0.5) is not None, 180.0, 0.2):
+            raise RuntimeError(f"{s} did not come up:\n{procs[-1].output()[-1000:]}")
+    return procs, session, keys
+
+
+def _stop(procs, session) -> None:
+    session.close()
+    for p in reversed(procs):
+        p.stop()
+
+
+def lockstep(seconds: float, feedback: str, logs: Path) -> dict:
+    opts = UpOptions(feedback=feedback, job="fixed-point", duration_s=seconds + 30.0)
+    procs, session, keys = _start_stack(opts, logs)
+    try:
+        psd_at: dict[int, float] = {}
+        latency_us: list[float] = []
+        lock = threading.Lock()
+
+        def on_psd(sample):
+            from afrg_shared.messages import PsdFrame
+            tick = PsdFrame.decode(sample.payload.to_bytes()).tick
+            with lock:
+                psd_at[tick] = time.perf_counter()
+
+        def on_cmd(sample):
+            from afrg_shared.messages import JointCommand
+            now = time.perf_counter()
+            tick = JointCommand.decode(sample.payload.to_bytes()).tick
+            with lock:
+                start = psd_at.pop(tick, None)
+                if start is not None:
+                    latency_us.append((now - start) * 1e6)
+
+        subs = [session.declare_subscriber(keys.audio_psd, on_psd),
+                session.declare_subscriber(keys.robot_command, on_cmd)]
+        from afrg_controller.grind import request_job
+        request_job(session, keys, JobRequest(seq=1, t=0.0, action="start", job_id="bench", job="fixed-point",
+                                              target_force_n=3.0, duration_s=seconds + 30.0), ready_timeout_s=30)
+        time.sleep(2.0)  # past start-up and approach transients
+        t0, ticks0 = time.monotonic(), query_stats(session, keys, "robot_sim")["ticks"]
+        time.sleep(seconds)
+        t1, ticks1 = time.monotonic(), query_stats(session, keys, "robot_sim")["ticks"]
+        for s in subs:
+            s.undeclare()
+        factor = (ticks1 - ticks0) / 100.0 / (t1 - t0)
+        return {"realtime_factor": factor, "latency_us": percentiles(latency_us)}
+    finally:
+        _stop(procs, session)
+
+
+def realtime(seconds: float, rate_hz: float, logs: Path) -> dict:
+    opts = UpOptions(feedback="ft", realtime=True, control_rate_hz=rate_hz)
+    procs, session, keys = _start_stack(opts, logs, services=("robot_sim", "controller"))
+    try:
+        s0 = query_stats(session, keys, "robot_sim")
+        time.sleep(seconds)
+        s1 = query_stats(session, keys, "robot_sim")
+        periods = s1["ticks"] - s0["ticks"]
+        late = s1.get("late_periods", 0) - s0.get("late_periods", 0)
+        return {"rate_hz": rate_hz, "seconds": seconds, "periods": periods, "late_periods": late,
+                "missed_pct": 100.0 * late / periods if periods else float("nan")}
+    finally:
+        _stop(procs, session)
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="afrg bench stack", description=__doc__.splitlines()[0])
+    parser.add_argument("--lockstep-s", type=float, default=20.0, help="wall seconds of lock-step grinding")
+    parser.add_argument("--feedback", default="acoustic", choices=("acoustic", "ft"))
+    parser.add_argument("--realtime-s", type=float, default=60.0, help="wall seconds of the 500 Hz real-time run")
+    parser.add_argument("--rate-hz", type=float, default=500.0)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    logs = Path(tempfile.mkdtemp(prefix="afrg-bench-stack-"))
+    ls = lockstep(args.lockstep_s, args.feedback, logs)
+    rt = realtime(args.realtime_s, args.rate_hz, logs) if args.realtime_s > 0 else None
+    rows = [["lock-step real-time factor (100 Hz, %s feedback)" % args.feedback, f"{ls['realtime_factor']:.2f}x",
+             ">= 10x"],
+            ["PSD frame -> joint command latency p50", f"{ls['latency_us']['p50'] / 1e3:.2f} ms", ""],
+            ["PSD frame -> joint command latency p99", f"{ls['latency_us']['p99'] / 1e3:.2f} ms", ""]]
+    if rt:
+        rows.append([f"real-time missed periods at {rt['rate_hz']:.0f} Hz over {rt['seconds']:.0f} s",
+                     f"{rt['missed_pct']:.3f} % ({rt['late_periods']}/{rt['periods']})", "< 0.1 %"])
+    report("stack", {"lockstep": ls, "realtime": rt, "logs": str(logs)},
+           format_table(["figure", "measured", "target"], rows), args.json)
+    return 0

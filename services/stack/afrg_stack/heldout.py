@@ -1,0 +1,145 @@
+"""`afrg evaluate --scenario/--seed`: freshly simulated held-out trials, then the offline evaluation.
+
+The paper's evaluation tasks ("Experiments"), F/T-controlled so the force log is the reference:
+short fixed-point trials (10 s each) at different points of the edge and one long line
+(90 s) per target level, at 2, 3 and 4 N. The trials are recorded exactly like the training
+data (:func:`afrg_stack.collect.run_trial`, the estimator's recorder) with seeds from their
+own domain (never a training seed), then both estimators of the model file run over the
+recorded audio offline (:func:`afrg_estimator.evaluate.evaluate_dataset`): RMSE, MAE, bias,
+RMSE per level, the paper's three plots and ``metrics.json``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from afrg_shared.config import ConfigError, load_config, section, setting
+
+from .collect import (SEED_DOMAIN_HELDOUT, CollectError, CollectSettings, TrialSpec, check_or_write_manifest,
+                      edge_range_m, load_base_scenario, run_trials)
+
+
+@dataclass(frozen=True)
+class HeldoutSettings:
+    """Settings of the held-out trials (``afrg evaluate --set heldout.x=...``)."""
+
+    targets_n: tuple[float, ...] = setting((2.0, 3.0, 4.0), lo=0.6, hi=6.5, help="paper: 2, 3, 4 N")
+    points_per_level: int = setting(3, lo=0, hi=50, help="fixed-point trials per level")
+    point_s: float = setting(10.0, lo=1.0, hi=600.0, help="time in contact of a fixed-point trial (paper 10 s)")
+    line_s: float = setting(90.0, lo=0.0, hi=600.0, help="duration of the line per level (paper 90 s; 0 = none)")
+    point_margin_m: float = setting(0.004, lo=0.001, hi=0.05)
+    control_rate_hz: float = setting(100.0, lo=10.0, hi=1000.0)
+    workers: int = setting(2, lo=1, hi=64)
+
+
+@dataclass(frozen=True)
+class HeldoutConfig:
+    heldout: HeldoutSettings = section(HeldoutSettings)
+
+
+def plan_heldout(settings: HeldoutSettings, base_scenario, seed: int) -> list[TrialSpec]:
+    """Fixed points spread over the edge and one line per level, seeds of the held-out domain."""
+    geometry = base_scenario.geometry
+    lo, hi = edge_range_m(geometry, settings.point_margin_m)
+    specs: list[TrialSpec] = []
+    k = 0
+    for level_index, target in enumerate(settings.targets_n):
+        n = settings.points_per_level
+        # staggered per level so the levels do not share points
+        offsets = (np.arange(n) + 0.5 + 0.25 * level_index / max(1, len(settings.targets_n))) / max(n, 1)
+        jobs = [("fixed-point", float(lo + (hi - lo) * o)) for o in offsets]
+        if settings.line_s > 0:
+            jobs.append(("line", float(lo)))
+        for job, point in jobs:
+            rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(SEED_DOMAIN_HELDOUT, k)))
+            name = f"heldout_{k:03d}_{'point' if job == 'fixed-point' else 'line'}_{target:g}N"
+            common = dict(name=name, job=job, mode="intermittent", target_force_n=float(target),
+                          point_m=round(point, 6), scenario_seed=int(rng.integers(0, 2**31 - 1)),
+                          disc_sharpness=base_scenario.disc_sharpness,
+                          ambient_noise_db=base_scenario.ambient_noise_db, mic_gain_db=base_scenario.mic_gain_db)
+            if job == "line":
+                length = hi - lo
+                specs.append(TrialSpec(contact_s=settings.line_s, length_m=round(length, 6),
+                                       feed_rate_m_s=length / settings.line_s, **common))
+            else:
+                specs.append(TrialSpec(contact_s=settings.point_s, **common))
+            k += 1
+    return specs
+
+
+def _collect_settings(settings: HeldoutSettings) -> CollectSettings:
+    """The collection settings the trials run with (the controller of the training collection)."""
+    return CollectSettings(control_rate_hz=settings.control_rate_hz, workers=settings.workers,
+                           targets_n=tuple(settings.targets_n))
+
+
+def simulate_heldout(out: str | os.PathLike, settings: HeldoutSettings = HeldoutSettings(), *,
+                     scenario_path: str | os.PathLike | None = None, seed: int = 0,
+                     progress: bool = True) -> Path:
+    """Record the held-out trials into ``out`` (resumable); returns the dataset directory."""
+    from afrg_estimator.dataset import DatasetRecorder
+    from afrg_shared.config import to_dict
+
+    base = load_base_scenario(scenario_path)
+    specs = plan_heldout(settings, base, seed)
+    if not specs:
+        raise CollectError("no held-out trials planned (points_per_level = 0 and line_s = 0)")
+    out = Path(out)
+    recorder = DatasetRecorder(out)
+    manifest = {"format": "afrg-heldout", "settings": {k: v for k, v in to_dict(settings).items() if k != "workers"},
+                "seed": seed, "base_scenario": to_dict(base), "trials": [s.name for s in specs]}
+    check_or_write_manifest(out, manifest)
+    run_trials(specs, recorder, base, _collect_settings(settings), progress=progress, desc="held-out",
+               metadata={"purpose": "held-out", "heldout_seed": seed,
+                         "scenario_file": str(scenario_path) if scenario_path else None})
+    return out
+
+
+def evaluate_simulated(model_path: str | os.PathLike, out: str | os.PathLike, *,
+                       settings: HeldoutSettings = HeldoutSettings(), scenario_path: str | os.PathLike | None = None,
+                       seed: int = 0, plots: bool = True, progress: bool = True) -> dict:
+    """Simulate held-out trials into ``out/heldout_seed<N>`` and evaluate the model on them."""
+    from afrg_estimator.evaluate import evaluate_dataset
+
+    out = Path(out)
+    t0 = time.perf_counter()
+    data = simulate_heldout(out / f"heldout_seed{seed}", settings, scenario_path=scenario_path, seed=seed,
+                            progress=progress)
+    t1 = time.perf_counter()
+    summary = evaluate_dataset(model_path, data, out, plots=plots)
+    summary.update(heldout_seed=seed, scenario=str(scenario_path) if scenario_path else "default (aa6061 factory)",
+                   simulate_wall_s=t1 - t0, evaluate_wall_s=time.perf_counter() - t1)
+    import json
+
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=float))
+    return summary
+
+
+def main(argv: Sequence[str] | None = None, *, model_path: str, out: str, scenario: str | None, seed: int | None,
+         plots: bool = True) -> int:
+    """Called by `afrg evaluate` with its parsed options; ``argv`` are ``--set heldout.x=...`` items."""
+    from afrg_estimator.dataset import DatasetError
+    from afrg_estimator.evaluate import format_summary
+    from afrg_estimator.modelfile import ModelFileError
+
+    try:
+        settings = load_config(HeldoutConfig, overrides=list(argv or ())).heldout
+        summary = evaluate_simulated(model_path, out, settings=settings, scenario_path=scenario,
+                                     seed=0 if seed is None else seed, plots=plots)
+    except (ConfigError, CollectError, DatasetError, ModelFileError, OSError, ValueError) as exc:
+        print(f"afrg evaluate: {exc}", file=sys.stderr)
+        return 2
+    print(format_summary(summary))
+    print(f"held-out trials simulated in {summary['simulate_wall_s']:.1f} s, evaluated in "
+          f"{summary['evaluate_wall_s']:.1f} s; wrote {out}/metrics.json")
+    return 0
+
+
+__all__ = ["HeldoutSettings", "plan_heldout", "simulate_heldout", "evaluate_simulated", "main"]
