@@ -11,7 +11,7 @@ import argparse
 import sys
 from dataclasses import dataclass
 from importlib.metadata import entry_points
-from typing import Callable, Sequence, TypeVar
+from typing import Any, Callable, Mapping, Sequence, TypeVar
 
 from .config import ConfigError, RuntimeSettings, load_config
 
@@ -71,20 +71,23 @@ def service_parser(prog: str, description: str) -> argparse.ArgumentParser:
     return parser
 
 
-def config_from_args(cls: type[T], args: argparse.Namespace, extra_overrides: Sequence[str] = ()) -> T:
-    """Load ``cls`` from ``--config``, the environment, ``--set`` and the shortcut options."""
+def config_from_args(cls: type[T], args: argparse.Namespace, extra_overrides: Sequence[str] = (),
+                     data: Mapping[str, Any] | None = None) -> T:
+    """Load ``cls`` from ``--config``, ``data`` (tables laid over the file, e.g. a scenario
+    file), the environment, ``--set`` and the shortcut options."""
     overrides = list(args.set)
     if args.cell:
-        overrides.append(f"cell={_toml_str(args.cell)}")
+        overrides.append(f"cell={toml_str(args.cell)}")
     if args.connect:
-        overrides.append("zenoh.connect=[" + ",".join(map(_toml_str, args.connect)) + "]")
+        overrides.append("zenoh.connect=[" + ",".join(map(toml_str, args.connect)) + "]")
     if args.listen:
-        overrides.append("zenoh.listen=[" + ",".join(map(_toml_str, args.listen)) + "]")
+        overrides.append("zenoh.listen=[" + ",".join(map(toml_str, args.listen)) + "]")
     overrides.extend(extra_overrides)
-    return load_config(cls, file=args.config, overrides=overrides)
+    return load_config(cls, file=args.config, data=data, overrides=overrides)
 
 
-def _toml_str(value: str) -> str:
+def toml_str(value: str) -> str:
+    """``value`` as a TOML string literal, for building ``--set`` overrides."""
     return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 

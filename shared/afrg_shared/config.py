@@ -199,6 +199,17 @@ def _build(cls: type[T], data: Mapping[str, Any], prefix: str, env: Mapping[str,
     return obj
 
 
+def deep_merge(base: Mapping[str, Any], extra: Mapping[str, Any]) -> dict:
+    """``base`` with ``extra`` laid over it, tables merged key by key."""
+    out = dict(base)
+    for key, value in extra.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
 def _parse_override(item: str) -> tuple[list[str], Any]:
     if "=" not in item:
         raise ConfigError(f"override {item!r} must look like section.field=value")
@@ -240,15 +251,13 @@ def load_config(cls: type[T], *, file: str | os.PathLike | None = None,
                 env: Mapping[str, str] | None = None) -> T:
     """Build and validate a ``cls`` from a TOML file, the environment and overrides.
 
-    Precedence, lowest first: field defaults, ``file`` (or ``data``), ``AFRG_*`` environment,
-    ``overrides``. One file may configure the whole cell: top-level tables named in
+    Precedence, lowest first: field defaults, ``file``, ``data`` (merged table by table over the
+    file), ``AFRG_*`` environment, ``overrides``. One file may configure the whole cell: top-level tables named in
     :data:`SECTIONS` that ``cls`` does not declare belong to other programs and are skipped.
     """
-    merged: dict = {}
-    if file is not None:
-        merged.update(read_toml(file))
+    merged: dict = read_toml(file) if file is not None else {}
     if data is not None:
-        merged.update(dict(data))
+        merged = deep_merge(merged, data)
     own = {f.name for f in dataclasses.fields(cls)}
     for name in SECTIONS:
         if name not in own:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from afrg_shared.cli import Command, config_from_args, service_parser
+from afrg_shared.cli import Command, config_from_args, service_parser, toml_str
 
 
 def _run(argv: list[str]) -> int:
@@ -15,7 +15,7 @@ def _run(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     extra = []
     if args.source:
-        extra.append("audio.source=" + _toml_str(args.source))
+        extra.append("audio.source=" + toml_str(args.source))
     if args.publish_raw:
         extra.append('audio.role="publish-raw"')
 
@@ -29,8 +29,6 @@ def _run(argv: list[str]) -> int:
     return main(config)
 
 
-def _toml_str(value: str) -> str:
-    return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
 COMMAND = Command("audio service: PSD frames from simulated audio, a WAV/FLAC file or a live device", _run)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from afrg_shared.cli import Command, config_from_args, service_parser
+from afrg_shared.cli import Command, config_from_args, service_parser, toml_str
 
 
 def _run(argv: list[str]) -> int:
@@ -13,9 +13,9 @@ def _run(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     extra = []
     if args.save:
-        extra.append(f'telemetry.save_path="{args.save}"')
+        extra.append(f"telemetry.save_path={toml_str(args.save)}")
     if args.rerun_connect:
-        extra.append(f'telemetry.connect_url="{args.rerun_connect}"')
+        extra.append(f"telemetry.connect_url={toml_str(args.rerun_connect)}")
     if args.serve_port is not None:
         extra.append(f"telemetry.serve_port={args.serve_port}")
     from afrg_shared.runtime import configure_logging
