@@ -26,7 +26,7 @@ from afrg_shared.procs import ManagedProcess, afrg_argv, free_port, wait_for
 from afrg_shared.runtime import query_stats
 from afrg_shared.session import open_session
 
-from .up import UpOptions, service_argv
+from .up import UpOptions, service_argv, skipped_services
 
 LOOP_SERVICES = ("robot_sim", "audio", "estimator", "controller")
 
@@ -36,11 +36,16 @@ def _start_stack(opts: UpOptions, logs: Path, services=LOOP_SERVICES):
     procs = [ManagedProcess("router", afrg_argv("router", "--listen", endpoint), log_dir=logs)]
     if not wait_for(lambda: "router listening" in procs[0].output(), 60.0):
         raise RuntimeError("router did not start")
+    services = [s for s in services if s not in skipped_services(opts)]
     procs += [ManagedProcess(s, service_argv(s, opts, endpoint), log_dir=logs) for s in services]
     session = open_session(ZenohSettings(connect=[endpoint]))
     keys = CellKeys(opts.cell)
+    def ready(name: str) -> bool:
+        stats = query_stats(session, keys, name, 0.5)
+        return stats is not None and (name != "robot_sim" or "ticks" in stats)
+
     for s in services:
-        if not wait_for(lambda: query_stats(session, keys, s, 0.5) is not None, 180.0, 0.2):
+        if not wait_for(lambda: ready(s), 180.0, 0.2):
             raise RuntimeError(f"{s} did not come up:\n{procs[-1].output()[-1000:]}")
     return procs, session, keys
 
