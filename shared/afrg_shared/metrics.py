@@ -1,14 +1,17 @@
 """Force-control and estimation metrics, defined once for jobs, `afrg up` and the experiments.
 
-Definitions (the paper annotates rise time, overshoot and steady-state error on the measured
-force of a grinding run but does not define them; these are the usual step-response ones):
+The paper annotates rise time, overshoot and steady-state error on the measured force of a
+grinding pass but does not define them; these are the definitions used everywhere here
+(t = 0 at the start of the pass, i.e. contact detection; F the evaluated force; F* the target):
 
-- **rise time**: from the first sample at or above 10 % of the target to the first at or above
-  90 %, after the start of force control;
-- **overshoot**: ``max(0, max(F) - F*) / F* * 100`` over the grind phase;
-- **steady-state window**: from ``settle_s`` after the 90 % crossing to the end of the grind
-  phase (so the transient is excluded);
-- **steady-state error**: ``|mean(F) - F*|`` in that window; **force std**: ``std(F)`` there.
+* steady-state window: from ``settle_s`` after the start to the end of the pass;
+* ``steady_state_error_n`` = |mean(F over the window) − F*|; ``force_std_n`` = std(F) there;
+  ``rmse_n`` = sqrt(mean((F − F*)²)) there; ``mean_force_n``; ``window_s`` its length;
+* ``rise_time_s`` = time from the first sample ≥ 10 % of F* to the first ≥ 90 % of F*
+  (NaN if F never reaches 90 %);
+* ``overshoot_pct`` = 100 · max(0, max(F̃) − F*) / F* over the transient (before the window),
+  with F̃ a 5-sample moving average so that sensor noise alone does not count as overshoot;
+* ``max_force_n`` over the whole pass.
 """
 
 from __future__ import annotations
@@ -17,60 +20,69 @@ import math
 
 import numpy as np
 
+METRIC_NAMES = ("steady_state_error_n", "force_std_n", "rise_time_s", "overshoot_pct", "rmse_n",
+                "mean_force_n", "max_force_n", "window_s")
 
-def step_response_metrics(t_s: np.ndarray, force_n: np.ndarray, target_force_n: float,
-                          start_s: float | None = None, end_s: float | None = None,
-                          settle_s: float = 1.0) -> dict[str, float]:
-    """Rise time, overshoot, steady-state error and std of a force trace.
+
+def force_metrics(t_s: np.ndarray, force_n: np.ndarray, target_n: float, settle_s: float = 1.0,
+                  start_s: float | None = None, end_s: float | None = None,
+                  smooth_samples: int = 5) -> dict[str, float]:
+    """The metrics of one pass (see the module docstring).
 
     Parameters
     ----------
     t_s, force_n
-        Time stamps and measured normal force, same length.
-    target_force_n
-        The set point F*.
-    start_s, end_s
-        The grind phase (force control active); default the whole trace.
+        Increasing time stamps and the evaluated normal force, same length.
+    target_n
+        The set point F* (> 0).
     settle_s
-        Time after the 90 % crossing excluded from the steady-state window.
-
-    Returns
-    -------
-    dict
-        ``rise_time_s``, ``overshoot_pct``, ``steady_state_error_n``, ``force_std_n``,
-        ``steady_mean_n``, ``steady_window_s`` (NaN where undefined, e.g. the target was never
-        reached).
+        Transient excluded from the steady-state window, from the start of the pass.
+    start_s, end_s
+        The pass within the trace (default: all of it); ``t`` is measured from ``start_s``.
     """
     t = np.asarray(t_s, dtype=float)
     f = np.asarray(force_n, dtype=float)
     if t.shape != f.shape:
         raise ValueError(f"t_s and force_n differ in shape: {t.shape} vs {f.shape}")
-    if target_force_n <= 0:
-        raise ValueError(f"target_force_n must be positive, got {target_force_n}")
-    start = t[0] if start_s is None and t.size else (start_s or 0.0)
-    end = t[-1] if end_s is None and t.size else (end_s if end_s is not None else 0.0)
-    phase = (t >= start) & (t <= end)
-    nan = float("nan")
-    out = {"rise_time_s": nan, "overshoot_pct": nan, "steady_state_error_n": nan, "force_std_n": nan,
-           "steady_mean_n": nan, "steady_window_s": 0.0}
-    if not phase.any():
+    if not target_n > 0:
+        raise ValueError(f"target_n must be positive, got {target_n}")
+    out = {name: math.nan for name in METRIC_NAMES}
+    keep = np.ones(t.shape, dtype=bool)
+    if start_s is not None:
+        keep &= t >= start_s
+    if end_s is not None:
+        keep &= t <= end_s
+    t, f = t[keep], f[keep]
+    if t.size == 0:
         return out
-    tp, fp = t[phase], f[phase]
-    out["overshoot_pct"] = float(max(0.0, fp.max() - target_force_n) / target_force_n * 100.0)
-    above10 = np.flatnonzero(fp >= 0.1 * target_force_n)
-    above90 = np.flatnonzero(fp >= 0.9 * target_force_n)
-    if above10.size == 0 or above90.size == 0:
-        return out
-    t90 = tp[above90[0]]
-    out["rise_time_s"] = float(t90 - tp[above10[0]])
-    steady = tp >= t90 + settle_s
-    if steady.sum() < 2:
-        return out
-    fs = fp[steady]
-    out["steady_mean_n"] = float(fs.mean())
-    out["steady_state_error_n"] = float(abs(fs.mean() - target_force_n))
-    out["force_std_n"] = float(fs.std())
-    out["steady_window_s"] = float(tp[steady][-1] - tp[steady][0])
+    t = t - (t[0] if start_s is None else start_s)
+    out["max_force_n"] = float(f.max())
+    window = t >= settle_s
+    if window.sum() >= 2:
+        fw = f[window]
+        out["steady_state_error_n"] = float(abs(fw.mean() - target_n))
+        out["force_std_n"] = float(fw.std())
+        out["rmse_n"] = float(np.sqrt(np.mean((fw - target_n) ** 2)))
+        out["mean_force_n"] = float(fw.mean())
+        out["window_s"] = float(t[window][-1] - t[window][0])
+    lo_hit = np.flatnonzero(f >= 0.1 * target_n)
+    hi_hit = np.flatnonzero(f >= 0.9 * target_n)
+    if lo_hit.size and hi_hit.size:
+        out["rise_time_s"] = float(t[hi_hit[0]] - t[lo_hit[0]])
+    transient = f[~window] if (~window).any() else f
+    k = min(smooth_samples, transient.size)
+    smooth = np.convolve(transient, np.ones(k) / k, mode="valid")
+    out["overshoot_pct"] = float(100.0 * max(0.0, smooth.max() - target_n) / target_n)
+    return out
+
+
+def aggregate(per_pass: list[dict[str, float]]) -> dict[str, float]:
+    """Mean of each metric over passes (NaNs ignored); ``max_force_n`` is the maximum."""
+    out: dict[str, float] = {}
+    for name in METRIC_NAMES:
+        values = np.array([m[name] for m in per_pass if not math.isnan(m.get(name, math.nan))])
+        if values.size:
+            out[name] = float(values.max() if name == "max_force_n" else values.mean())
     return out
 
 

@@ -10,7 +10,7 @@ import zenoh
 
 from afrg_shared.keys import CellKeys
 from afrg_shared.messages import ForceEstimate, JobStatus, MessageError, ProcessTruth, Wrench
-from afrg_shared.metrics import line_residual_mm, rmse, step_response_metrics
+from afrg_shared.metrics import force_metrics, line_residual_mm, rmse
 
 
 @dataclass
@@ -117,7 +117,7 @@ def summarize(trace: RunTrace, job_id: str, target_force_n: float, geometry_star
     truth = _series(trace.truth_fn, ticks)
     start, end = grind_window(trace.statuses, job_id, trace.t_of_tick)
     have = ~np.isnan(measured)
-    step = step_response_metrics(t[have], measured[have], target_force_n, start, end)
+    step = force_metrics(t[have], measured[have], target_force_n, settle_s=1.5, start_s=start, end_s=end)
     in_grind = (t >= start) & (t <= end)
     pairs = in_grind & ~np.isnan(measured) & ~np.isnan(estimate)
     depth_mm = np.array([])
