@@ -26,7 +26,7 @@ from afrg_shared.procs import ManagedProcess, afrg_argv, free_port, wait_for
 from afrg_shared.runtime import query_stats
 from afrg_shared.session import open_session
 
-from .up import UpOptions, service_argv, skipped_services
+from .up import UpOptions, service_argv, skipped_services, stop_children_on_sigterm
 
 LOOP_SERVICES = ("robot_sim", "audio", "estimator", "controller")
 
@@ -34,20 +34,32 @@ LOOP_SERVICES = ("robot_sim", "audio", "estimator", "controller")
 def _start_stack(opts: UpOptions, logs: Path, services=LOOP_SERVICES):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     procs = [ManagedProcess("router", afrg_argv("router", "--listen", endpoint), log_dir=logs)]
-    if not wait_for(lambda: "router listening" in procs[0].output(), 60.0):
-        raise RuntimeError("router did not start")
-    services = [s for s in services if s not in skipped_services(opts)]
-    procs += [ManagedProcess(s, service_argv(s, opts, endpoint), log_dir=logs) for s in services]
-    session = open_session(ZenohSettings(connect=[endpoint]))
-    keys = CellKeys(opts.cell)
+    session = None
+    try:
+        if not wait_for(lambda: "router listening" in procs[0].output(), 60.0):
+            raise RuntimeError("router did not start")
+        services = [s for s in services if s not in skipped_services(opts)]
+        procs += [ManagedProcess(s, service_argv(s, opts, endpoint), log_dir=logs) for s in services]
+        session = open_session(ZenohSettings(connect=[endpoint]))
+        _wait_ready(session, CellKeys(opts.cell), services, procs)
+    except BaseException:
+        if session is not None:
+            session.close()
+        for p in reversed(procs):
+            p.stop()
+        raise
+    return procs, session, CellKeys(opts.cell)
+
+
+def _wait_ready(session, keys: CellKeys, services, procs) -> None:
     def ready(name: str) -> bool:
         stats = query_stats(session, keys, name, 0.5)
         return stats is not None and (name != "robot_sim" or "ticks" in stats)
 
     for s in services:
         if not wait_for(lambda: ready(s), 180.0, 0.2):
-            raise RuntimeError(f"{s} did not come up:\n{procs[-1].output()[-1000:]}")
-    return procs, session, keys
+            proc = next(p for p in procs if p.name == s)
+            raise RuntimeError(f"{s} did not come up:\n{proc.output()[-1000:]}")
 
 
 def _stop(procs, session) -> None:
@@ -119,6 +131,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--rate-hz", type=float, default=500.0)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
+    stop_children_on_sigterm()
     logs = Path(tempfile.mkdtemp(prefix="afrg-bench-stack-"))
     ls = lockstep(args.lockstep_s, args.feedback, logs)
     rt = realtime(args.realtime_s, args.rate_hz, logs) if args.realtime_s > 0 else None

@@ -582,7 +582,13 @@ def plot_wear(records: list[RunRecord], metrics: dict, out: Path) -> list[str]:
 # ============================================================================ running and reporting
 
 
-def run_specs(specs: list[CellRunSpec], out: Path, *, in_process: bool, progress: bool, desc: str) -> list[RunRecord]:
+def run_specs(specs: list[CellRunSpec], out: Path, *, in_process: bool, progress: bool, desc: str,
+              start_ticks: dict[str, Sequence[int]] | None = None) -> list[RunRecord]:
+    """Run every spec on the chosen backend, one after another, with one progress bar.
+
+    ``start_ticks`` (in process only): per run name, the ticks its jobs start at (as a stack
+    run recorded them in ``metrics.json`` ``runs[].start_ticks``), to reproduce that run exactly.
+    """
     from tqdm import tqdm
 
     bar = tqdm(total=round(sum(s.sim_seconds for s in specs)), unit="sim s", desc=desc, disable=not progress,
@@ -600,7 +606,7 @@ def run_specs(specs: list[CellRunSpec], out: Path, *, in_process: bool, progress
         for spec in specs:
             bar.set_postfix_str(spec.name)
             if in_process:
-                rec = run_in_process(spec, progress=tick)
+                rec = run_in_process(spec, progress=tick, start_ticks=(start_ticks or {}).get(spec.name))
             else:
                 rec = run_on_stack(spec, out / "logs" / spec.name, progress=tick)
             records.append(rec)
@@ -701,12 +707,16 @@ REPORTS = {"force-estimation": report_force_estimation, "force-control": report_
 
 
 def run_experiment(name: str, out: Path, cfg: ExperimentConfig, *, seed: int, model: str, in_process: bool,
-                   progress: bool = True, command: str = "") -> dict:
-    """Run one experiment into ``out``; returns its metrics (also in ``out/metrics.json``)."""
+                   progress: bool = True, command: str = "",
+                   start_ticks: dict[str, Sequence[int]] | None = None) -> dict:
+    """Run one experiment into ``out``; returns its metrics (also in ``out/metrics.json``).
+
+    ``start_ticks``: see :func:`run_specs` (replaying a stack run in process).
+    """
     out.mkdir(parents=True, exist_ok=True)
     specs = PLANS[name](cfg, seed, model)
     wall0 = time.perf_counter()
-    records = run_specs(specs, out, in_process=in_process, progress=progress, desc=name)
+    records = run_specs(specs, out, in_process=in_process, progress=progress, desc=name, start_ticks=start_ticks)
     wall = time.perf_counter() - wall0
     if name == "force-estimation":
         metrics, cat = analyze_force_estimation(records, cfg)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -193,6 +194,14 @@ def run(opts: UpOptions) -> dict:
             proc.stop(timeout_s=15.0)
 
 
+def stop_children_on_sigterm() -> None:
+    """Turn SIGTERM into SystemExit so ``finally`` blocks stop every child process by PID."""
+    def on_term(signum, frame):
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, on_term)
+
+
 def _json_default(value):
     if isinstance(value, (np.floating, np.integer)):
         return value.item()
@@ -246,6 +255,7 @@ def _run(argv: list[str]) -> int:
                      realtime=a.realtime, control_rate_hz=a.control_rate_hz, out=a.out,
                      rerun_connect=a.rerun_connect, router_listen=a.router_listen, model=a.model, cell=a.cell,
                      external=tuple(a.external), service_listen=a.service_listen, timeout_s=a.timeout_s)
+    stop_children_on_sigterm()
     try:
         summary = run(opts)
     except RuntimeError as exc:
