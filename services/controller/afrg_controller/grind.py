@@ -30,17 +30,23 @@ def request_job(session: zenoh.Session, keys: CellKeys, request: JobRequest, tim
                 ready_timeout_s: float = 0.0) -> JobStatus:
     """Send one request to ``keys.job_control`` and return the controller's JobStatus.
 
-    With ``ready_timeout_s`` > 0 the request is repeated while no controller answers, for a
-    stack that is still starting.
+    With ``ready_timeout_s`` > 0 the request is repeated while no controller answers, or while it
+    refuses for lack of current robot state or feedback: a stack that is still starting.
     """
     deadline = time.monotonic() + ready_timeout_s
     while True:
         for reply in session.get(keys.job_control, payload=request.encode(), timeout=timeout_s):
             if reply.ok is not None:
                 try:
-                    return JobStatus.decode(reply.ok.payload.to_bytes())
+                    status = JobStatus.decode(reply.ok.payload.to_bytes())
                 except MessageError as exc:
                     raise JobClientError(f"the controller answered with an invalid JobStatus: {exc}") from None
+                # A controller whose inputs have not arrived yet refuses with "no current ...":
+                # a stack that is still starting, so ask again while the caller is willing to wait.
+                if not (status.state == "refused" and status.reason.startswith("no current")
+                        and time.monotonic() < deadline):
+                    return status
+                break
         if time.monotonic() >= deadline:
             raise JobClientError(f"no controller answered on {keys.job_control} within "
                                  f"{max(timeout_s, ready_timeout_s):g} s")

@@ -33,6 +33,10 @@ from .controller import Controller
 SERVICE_NAME = "controller"
 
 
+#: Lock-step wait per tick for feedback that has gone silent (see _run_lockstep).
+STALE_FEEDBACK_WAIT_S = 0.005
+
+
 class ControllerNode:
     """Inputs, the worker loop and the job queryable of one controller process."""
 
@@ -142,7 +146,10 @@ class ControllerNode:
                 if stop.is_set():
                     return
                 tick = self.robot_tick
-                deadline = time.monotonic() + wait_s
+                # Once the feedback has been silent past the watchdog, a full wait per tick would only
+                # crawl through the retract; a short one still lets a returning upstream catch up.
+                live = tick - self.feedback_tick <= self.settings.watchdog_periods
+                deadline = time.monotonic() + (wait_s if live else min(wait_s, STALE_FEEDBACK_WAIT_S))
                 while self.feedback_tick < tick and not stop.is_set():
                     remaining = deadline - time.monotonic()
                     if remaining <= 0 or self.robot_tick > tick:
