@@ -48,8 +48,7 @@ services:
 
   controller:
     <<: *afrg
-    image: afrg-shared
-    build: {<<: *build, dockerfile: shared/Dockerfile}
+    image: afrg-shared              # built once, by the router service
     command: ["controller", "--set", "controller.feedback=\"${AFRG_FEEDBACK:-acoustic}\""]
 
   telemetry:

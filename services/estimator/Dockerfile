@@ -7,11 +7,17 @@ ARG PIP_FIND_LINKS=/wheels
 ARG PIP_INSTALL_OPTS=
 ENV PIP_FIND_LINKS=${PIP_FIND_LINKS} PYTHONUNBUFFERED=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 # torch is pinned; point PIP_FIND_LINKS/PIP_INDEX_URL at a CPU wheel source to avoid the CUDA build
-COPY shared/ /src/shared/
-COPY services/audio/ /src/services/audio/
-COPY services/estimator/ /src/services/estimator/
+# Dependencies first, from the pyproject files alone: editing the code keeps this layer.
+COPY shared/pyproject.toml /src/shared/
+COPY services/audio/pyproject.toml /src/services/audio/
+COPY services/estimator/pyproject.toml /src/services/estimator/
 # The wheel folder is bind-mounted, not copied: it would stay in a layer of every image.
 RUN --mount=type=bind,source=docker/wheels,target=/wheels \
     python3 -m venv /opt/afrg && /opt/afrg/bin/pip install --no-cache-dir ${PIP_INSTALL_OPTS} /src/shared /src/services/audio /src/services/estimator
+COPY shared/ /src/shared/
+COPY services/audio/ /src/services/audio/
+COPY services/estimator/ /src/services/estimator/
+RUN --mount=type=bind,source=docker/wheels,target=/wheels \
+    /opt/afrg/bin/pip install --no-cache-dir --no-deps --force-reinstall ${PIP_INSTALL_OPTS} /src/shared /src/services/audio /src/services/estimator
 ENV PATH=/opt/afrg/bin:$PATH
 ENTRYPOINT ["afrg"]

@@ -1,0 +1,183 @@
+"""The rerun web viewer shows a cell recording streamed by the telemetry bridge.
+
+Once, end to end, as a person would see it: the real ``rerun --serve-web`` binary, the bridge's
+:class:`~afrg_telemetry.bridge.TelemetryLogger` (blueprint, robot model, force scalars) streaming
+to its gRPC port, and headless Chromium opening the viewer page. The screenshot is checked for
+the two force series drawn in colours picked for the test, and saved as
+``<tmp_path>/web_viewer.png``.
+
+Headless Chromium renders the viewer with ``--disable-gpu``: WebGPU/WebGL then run on the
+software rasteriser (the viewer shows a "Software rasterizer" badge). The page is driven over
+the DevTools protocol, because ``--screenshot`` fires before the viewer's wasm has started.
+"""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import io
+import json
+import math
+import shutil
+import subprocess
+import time
+import urllib.parse
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun as rr
+from PIL import Image
+from websockets.sync.client import connect  # ships with mujoco (robot_sim's dependency)
+
+from afrg_shared.examples import example_messages
+from afrg_shared.keys import CellKeys
+from afrg_shared.messages import ForceEstimate, ProcessTruth, Wrench
+from afrg_shared.procs import ManagedProcess, free_port, wait_for
+from afrg_telemetry.bridge import TelemetryLogger
+from afrg_telemetry.service import rerun_binary
+
+CHROMIUM = "/usr/bin/chromium"
+ESTIMATE_RGB = (230, 0, 230)   # magenta and green: colours the viewer's own UI does not use
+MEASURED_RGB = (0, 190, 0)
+KEYS = CellKeys()
+# The page may load only from loopback: the viewer's font preconnects must not leave the machine.
+LOOPBACK_ONLY = "MAP * ~NOTFOUND, EXCLUDE 127.0.0.1"
+
+
+@pytest.fixture(scope="session")
+def chromium() -> str:
+    """Debian's chromium, installed with apt when missing (CI machines start without it)."""
+    if not Path(CHROMIUM).exists():
+        if shutil.which("apt-get") is None:
+            pytest.skip("no /usr/bin/chromium and no apt-get to install it")
+        env = {"DEBIAN_FRONTEND": "noninteractive", "PATH": "/usr/sbin:/usr/bin:/sbin:/bin"}
+        subprocess.run(["apt-get", "update", "-q"], check=True, capture_output=True, env=env, timeout=600)
+        subprocess.run(["apt-get", "install", "-y", "-q", "--no-install-recommends", "chromium"],
+                       check=True, capture_output=True, env=env, timeout=900)
+    return CHROMIUM
+
+
+@pytest.fixture
+def web_viewer(tmp_path):
+    """A real ``rerun --serve-web`` on free loopback ports; yields (grpc_port, http_port)."""
+    rerun = rerun_binary()
+    subprocess.run([rerun, "analytics", "disable"], capture_output=True, timeout=30)
+    grpc_port, http_port = free_port(), free_port()
+    proc = ManagedProcess("rerun-web", [rerun, "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
+                                        "--web-viewer-port", str(http_port)], log_dir=tmp_path / "logs")
+    try:
+        assert wait_for(lambda: _http_ok(f"http://127.0.0.1:{http_port}/"), 30.0, 0.2), proc.output()
+        yield grpc_port, http_port
+    finally:
+        proc.stop(timeout_s=5.0)
+
+
+def _http_ok(url: str) -> bool:
+    try:
+        with urllib.request.urlopen(url, timeout=2) as reply:
+            return reply.status == 200
+    except OSError:
+        return False
+
+
+def stream_cell_recording(grpc_port: int, tmp_path: Path, ticks: int = 300) -> None:
+    """What ``afrg telemetry --rerun-connect`` sends: the static scene, then a few seconds of a job."""
+    rec = rr.RecordingStream("afrg-web-viewer-test", recording_id="web-viewer-test")
+    rec.connect_grpc(f"rerun+http://127.0.0.1:{grpc_port}/proxy")
+    logger = TelemetryLogger(rec, urdf_dir=tmp_path / "urdf")
+    logger.log_static_scene()
+    rec.log("force/estimate", rr.SeriesLines(colors=[ESTIMATE_RGB], widths=[3.0], names=["estimate"]), static=True)
+    rec.log("force/measured", rr.SeriesLines(colors=[MEASURED_RGB], widths=[3.0], names=["measured"]), static=True)
+    templates = {type(m): m for m in example_messages()}
+    for tick in range(ticks):
+        t = tick * 0.01
+        logger.log(KEYS.force_estimate, dataclasses.replace(
+            templates[ForceEstimate], t=t, tick=tick, force_n=3.0 + 0.8 * math.sin(t * 6.0)))
+        logger.log(KEYS.force_measured, dataclasses.replace(
+            templates[Wrench], t=t, tick=tick, normal_force_n=3.0 + 0.6 * math.cos(t * 4.0)))
+        logger.log(KEYS.process_truth, dataclasses.replace(
+            templates[ProcessTruth], t=t, tick=tick, tool_speed_rad_s=2900.0 + 100.0 * math.sin(t)))
+    rec.flush()
+    assert logger.logged == 3 * ticks
+
+
+class DevTools:
+    """The few DevTools-protocol calls the test needs, over the page target's websocket."""
+
+    def __init__(self, websocket) -> None:
+        self._ws = websocket
+        self._id = 0
+
+    @staticmethod
+    def page_url(port: int) -> str:
+        """The websocket of the browser's first page."""
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=5) as reply:
+            return next(t for t in json.load(reply) if t["type"] == "page")["webSocketDebuggerUrl"]
+
+    def call(self, method: str, **params) -> dict:
+        self._id += 1
+        self._ws.send(json.dumps({"id": self._id, "method": method, "params": params}))
+        while True:
+            message = json.loads(self._ws.recv(timeout=30))
+            if message.get("id") == self._id:
+                if "error" in message:
+                    raise RuntimeError(f"{method}: {message['error']}")
+                return message["result"]
+
+    def screenshot(self) -> bytes:
+        return base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
+
+
+def pixels_near(image: Image.Image, rgb: tuple[int, int, int], tolerance: int = 60) -> int:
+    """How many pixels lie within ``tolerance`` (per channel) of ``rgb``."""
+    pixels = np.asarray(image.convert("RGB"), dtype=np.int16)
+    return int(np.all(np.abs(pixels - np.array(rgb)) <= tolerance, axis=-1).sum())
+
+
+def test_web_viewer_draws_the_streamed_force_series_in_headless_chromium(chromium, web_viewer, tmp_path):
+    grpc_port, http_port = web_viewer
+    stream_cell_recording(grpc_port, tmp_path)  # the server buffers it for the viewer that joins
+
+    profile = tmp_path / "chromium-profile"
+    browser = ManagedProcess("chromium", [
+        chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync",
+        f"--host-resolver-rules={LOOPBACK_ONLY}", f"--user-data-dir={profile}", "--window-size=1280,800",
+        "--remote-debugging-address=127.0.0.1", "--remote-debugging-port=0", "about:blank",
+    ], log_dir=tmp_path / "logs")
+    try:
+        port_file = profile / "DevToolsActivePort"
+        assert wait_for(lambda: port_file.exists() and port_file.read_text().strip(), 30.0, 0.1), browser.output()
+        with connect(DevTools.page_url(int(port_file.read_text().split()[0])), max_size=None,
+                     open_timeout=10) as websocket:
+            shot, counts = look_at_the_viewer(DevTools(websocket), grpc_port, http_port)
+            shot.save(tmp_path / "web_viewer.png")
+    finally:
+        browser.stop(timeout_s=10.0)
+
+    colours = len(shot.convert("RGB").getcolors(1 << 20) or [])
+    assert colours > 500, f"screenshot looks blank ({colours} colours): {tmp_path / 'web_viewer.png'}"
+    assert min(counts) >= 1000, (
+        f"force series not drawn (estimate {counts[0]} px, measured {counts[1]} px): {tmp_path / 'web_viewer.png'}")
+
+
+def look_at_the_viewer(devtools: DevTools, grpc_port: int, http_port: int) -> tuple[Image.Image, tuple[int, int]]:
+    """Open the viewer page; return its screenshot and the pixels of each force series."""
+    devtools.call("Page.enable")
+    proxy = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
+    devtools.call("Page.navigate", url=f"http://127.0.0.1:{http_port}/?url={proxy}")
+
+    # The wasm viewer takes 10-30 s to start on the software rasteriser: poll until both
+    # series are drawn (each a 3-px line across the plot), or give up after two minutes.
+    shot, counts = None, (0, 0)
+    deadline = time.monotonic() + 120.0
+    while time.monotonic() < deadline:
+        time.sleep(2.0)
+        shot = Image.open(io.BytesIO(devtools.screenshot()))
+        counts = (pixels_near(shot, ESTIMATE_RGB), pixels_near(shot, MEASURED_RGB))
+        if min(counts) >= 1000:
+            break
+    assert shot is not None
+    return shot, counts
