@@ -33,7 +33,8 @@ def blueprint() -> rrb.Blueprint:
                 rrb.TimeSeriesView(origin="tool", name="Tool rotation (Hz)"),
             ),
             rrb.Horizontal(
-                rrb.Spatial3DView(origin="/", contents=["robot/**", "workpiece/**"], name="UR5"),
+                # tf_static holds the URDF's fixed frames: without it the links cannot be placed
+                rrb.Spatial3DView(origin="/", contents=["/robot/**", "/tf_static/**", "/workpiece/**"], name="UR5"),
                 rrb.Spatial2DView(origin="psd", name="PSD spectrogram"),
                 rrb.TimeSeriesView(origin="process", name="Disc state"),
             ),
