@@ -90,17 +90,17 @@ def _series(d: dict[int, float], ticks: np.ndarray) -> np.ndarray:
 
 
 def grind_window(statuses: list[JobStatus], job_id: str, t_of_tick: dict[int, float]) -> tuple[float, float]:
-    """Start and end (s) of the job's grind phase, from its status events' metrics."""
+    """Start and end (s) of the job's force-controlled grinding: from its first ``grind`` event
+    (contact detected) to its first ``retract`` event after that."""
     start = end = None
     for s in statuses:
         if s.job_id != job_id:
             continue
-        if start is None and s.state in ("contact", "grind"):
-            start = s.metrics.get("t_s", s.t)
-        if s.state == "grind":
-            end = s.metrics.get("t_s", s.t)
-        if s.state in ("retract", "done") and start is not None and end is not None:
-            end = max(end, s.metrics.get("t_s", s.t))
+        t = s.metrics.get("t_s", s.t)
+        if start is None and s.state == "grind":
+            start = t
+        elif start is not None and s.state in ("retract", "done", "failed", "stopped"):
+            end = t
             break
     times = sorted(t_of_tick.values())
     return (start if start is not None else (times[0] if times else 0.0),

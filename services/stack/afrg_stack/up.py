@@ -160,7 +160,9 @@ def run(opts: UpOptions) -> dict:
             raise RuntimeError(f"job refused: {reply.reason}")
         print(f"afrg up: job {job_id} ({opts.job}, {opts.target_force_n} N, {opts.feedback} feedback) {reply.state}")
         wall0 = time.monotonic()
-        final = recorder.wait_for_status(job_id, TERMINAL_STATES, opts.timeout_s)
+        # An accepted job is never refused later: a "refused" event for this id is an earlier
+        # attempt made while the stack was still starting (request_job asked again).
+        final = recorder.wait_for_status(job_id, TERMINAL_STATES - {"refused"}, opts.timeout_s)
         wall = time.monotonic() - wall0
         recorder.close()
         if final is None:
