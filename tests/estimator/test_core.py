@@ -62,3 +62,16 @@ def test_both_kinds_come_from_one_model_file(random_model_file):
     assert make_estimator("baseline", bundle).name == "baseline"
     with pytest.raises(ValueError, match="psdregnet or baseline"):
         make_estimator("oracle", bundle)
+
+
+def test_offline_batches_give_what_streaming_gives_including_gaps(random_model_file):
+    bundle = load_model(random_model_file)
+    frames = _frames(150, seed=4)
+    gap = np.zeros(150, bool)
+    gap[[70, 90]] = True
+    streaming = PsdRegNetEstimator(bundle)
+    outs = [streaming.step(f, gap=bool(g), tick=i) for i, (f, g) in enumerate(zip(frames, gap))]
+    force, valid = PsdRegNetEstimator(bundle).run_offline(frames, gap, batch=16)
+    assert valid.tolist() == [o.valid for o in outs]
+    assert valid.sum() == (150 - 39) - 40 - 20  # refilled after each gap
+    np.testing.assert_allclose(force[valid], [o.force_n for o in outs if o.valid], rtol=1e-5, atol=1e-5)

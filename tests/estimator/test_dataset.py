@@ -192,8 +192,12 @@ def test_import_reports_bad_files(tmp_path, capsys):
         read_force_csv(unordered)
 
 
-def test_collect_says_it_is_not_available_yet(capsys):
+def test_collect_without_the_simulator_stack_fails_with_a_clear_error(capsys, monkeypatch):
+    import sys
+
     from afrg_estimator.cli import _run_dataset
 
-    assert _run_dataset(["collect"]) == 2
-    assert "not implemented yet" in capsys.readouterr().err
+    monkeypatch.setitem(sys.modules, "afrg_stack.collect", None)  # as if afrg_stack were not installed
+    assert _run_dataset(["collect", "--out", "x"]) == 2
+    err = capsys.readouterr().err
+    assert "afrg dataset collect" in err and "afrg-stack" in err

@@ -124,11 +124,12 @@ def test_afrg_evaluate_compares_both_estimators_on_held_out_trials(tone_model, t
     assert "RMSE" in capsys.readouterr().out
 
 
-def test_evaluate_without_recorded_trials_explains_what_is_missing(tone_model, tmp_path, capsys):
+def test_evaluate_refuses_simulation_options_with_recorded_trials(tone_model, tmp_path, capsys):
     from afrg_estimator.cli import _run_evaluate
 
-    assert _run_evaluate(["--out", str(tmp_path), "--model", str(tone_model), "--seed", "4"]) == 2
-    assert "--dataset" in capsys.readouterr().err
+    args = ["--out", str(tmp_path), "--model", str(tone_model), "--dataset", str(tmp_path), "--seed", "4"]
+    assert _run_evaluate(args) == 2
+    assert "do not apply to --dataset" in capsys.readouterr().err
 
 
 def test_error_metrics_follow_their_definitions():

@@ -112,6 +112,12 @@ class Controller:
         self._results: OrderedDict[str, JobStatus] = OrderedDict()
         self._seq = 0
         self._job_counter = 0
+        #: Optional target-force profile ``profile(t_since_contact_s, target_n) -> target_n`` used
+        #: in contact and grind instead of the constant job target (e.g. a ramp from contact up to
+        #: the target, the paper's "continuous" dataset mode). Its value is clamped to
+        #: ``[0, job target]``, so a profile can never ask for more than the validated target.
+        #: None (default): the job's target from contact on.
+        self.target_force_profile = None
         self._reset_job()
 
     # ================================================================ inputs
@@ -301,7 +307,7 @@ class Controller:
                 self._fault(t_s, f"no contact down to {s.max_depth_m * 1e3:g} mm below the top")
         if self.phase in (CONTACT, GRIND):
             normal_mode = NORMAL_FORCE
-            force_error = None if feedback is None else self.job.target_force_n - feedback
+            force_error = None if feedback is None else self._target_now(t_s) - feedback
             self._log_sample(t_s, feedback, measured)
             if self.phase == CONTACT:
                 settled = force_error is not None and abs(force_error) <= s.settle_band_n
@@ -342,6 +348,16 @@ class Controller:
         return StepOutput(out.dq_rad_s, False, self.phase, out.tcp_velocity_m_s, np.array(ref_pos))
 
     # ================================================================ internals
+
+    def _target_now(self, t_s: float) -> float:
+        """The force target of this period (the job's, or the profile's clamped to it)."""
+        target = self.job.target_force_n
+        if self.target_force_profile is None:
+            return target
+        value = float(self.target_force_profile(t_s - self.contact_t, target))
+        if not math.isfinite(value):
+            return target
+        return min(max(value, 0.0), target)
 
     def _reset_job(self) -> None:
         self.job: JobPlan | None = None

@@ -121,7 +121,10 @@ def _run_dataset(argv: list[str]) -> int:
     imp.add_argument("--target-force-n", type=float, default=float("nan"))
     info = sub.add_parser("info", help="list the trials of a dataset")
     info.add_argument("path")
-    sub.add_parser("collect", help="collect the paper's dataset on the simulated cell (not available yet)")
+    sub.add_parser("collect", add_help=False,
+                   help="record the paper's dataset on the simulated cell (F/T control; needs afrg_stack)")
+    if argv and argv[0] == "collect":  # its options belong to afrg_stack.collect
+        return _run_collect(list(argv[1:]))
     args = parser.parse_args(argv)
 
     from .dataset import DatasetError, import_recording, iter_trials
@@ -144,13 +147,29 @@ def _run_dataset(argv: list[str]) -> int:
     except DatasetError as exc:
         print(f"afrg dataset {args.action}: {exc}", file=sys.stderr)
         return 2
-    print("afrg dataset collect: not implemented yet; it drives the simulator and the F/T controller, "
-          "which are still being written. Import real recordings with `afrg dataset import`.",
-          file=sys.stderr)
-    return 2
+    return 2  # not reached: argparse requires an action
 
 
-DATASET_COMMAND = Command("labelled datasets: import a WAV + force CSV, list trials (collect: coming)", _run_dataset)
+def _stack_module(name: str, what: str):
+    """``afrg_stack.<name>`` (simulator + controller), or None after printing why it is missing."""
+    import importlib
+
+    try:
+        return importlib.import_module(f"afrg_stack.{name}")
+    except ImportError as exc:
+        print(f"{what} needs the simulated cell and the controller (the afrg-stack package with afrg-robot-sim "
+              f"and afrg-controller, which need mujoco and pinocchio); it is not importable here: {exc}. "
+              "Install the whole workspace (./dev install) or use recorded data.", file=sys.stderr)
+        return None
+
+
+def _run_collect(argv: list[str]) -> int:
+    module = _stack_module("collect", "afrg dataset collect")
+    return 2 if module is None else int(module.main(argv))
+
+
+DATASET_COMMAND = Command("labelled datasets: collect on the simulated cell, import a WAV + force CSV, list trials",
+                          _run_dataset)
 
 # --------------------------------------------------------------------------------------------
 # afrg evaluate
@@ -158,17 +177,34 @@ DATASET_COMMAND = Command("labelled datasets: import a WAV + force CSV, list tri
 
 def _run_evaluate(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="afrg evaluate", description="PSDRegNet vs the baseline on held-out "
-                                     "trials: RMSE/MAE/bias, per-level RMSE, the paper's three plots, metrics.json.")
+                                     "trials: RMSE/MAE/bias, per-level RMSE, the paper's three plots, metrics.json. "
+                                     "Without --dataset the held-out trials are simulated (F/T control, new seeds: "
+                                     "10 s fixed points and a 90 s line at 2, 3, 4 N).")
     parser.add_argument("--out", required=True, metavar="DIR")
-    parser.add_argument("--model", required=True, metavar="MODEL")
+    parser.add_argument("--model", metavar="MODEL", help="model file (default: the shipped model)")
     parser.add_argument("--dataset", metavar="DIR", help="recorded held-out trials (e.g. a real recording)")
-    parser.add_argument("--scenario", metavar="FILE", help="simulate held-out trials (not available yet)")
-    parser.add_argument("--seed", type=int, help="seed of the simulated held-out trials (not available yet)")
+    parser.add_argument("--scenario", metavar="FILE", help="base scenario of the simulated held-out trials "
+                        "(default: AA6061, new disc, factory noise)")
+    parser.add_argument("--seed", type=int, help="seed of the simulated held-out trials (default 0)")
+    parser.add_argument("--set", metavar="FIELD=VALUE", action="append", default=[],
+                        help="simulated trials, e.g. --set heldout.line_s=30 --set heldout.points_per_level=2")
     parser.add_argument("--no-plots", action="store_true")
     args = parser.parse_args(argv)
+    from .modelfile import default_model_path
+
+    model = args.model or default_model_path()
+    if model is None:
+        print("afrg evaluate: no --model given and no shipped model is installed", file=sys.stderr)
+        return 2
     if not args.dataset:
-        print("afrg evaluate: simulated held-out trials (--scenario/--seed) need the simulator and the controller, "
-              "which are not available yet; pass --dataset DIR with recorded held-out trials.", file=sys.stderr)
+        module = _stack_module("heldout", "afrg evaluate without --dataset (simulated held-out trials)")
+        if module is None:
+            return 2
+        return int(module.main(args.set, model_path=str(model), out=args.out, scenario=args.scenario,
+                               seed=args.seed, plots=not args.no_plots))
+    if args.scenario or args.seed is not None or args.set:
+        print("afrg evaluate: --scenario/--seed/--set describe simulated trials; they do not apply to --dataset",
+              file=sys.stderr)
         return 2
 
     from .dataset import DatasetError
@@ -176,7 +212,7 @@ def _run_evaluate(argv: list[str]) -> int:
     from .modelfile import ModelFileError
 
     try:
-        summary = evaluate_dataset(args.model, args.dataset, args.out, plots=not args.no_plots)
+        summary = evaluate_dataset(model, args.dataset, args.out, plots=not args.no_plots)
     except (DatasetError, ModelFileError, ValueError) as exc:
         print(f"afrg evaluate: {exc}", file=sys.stderr)
         return 2

@@ -110,6 +110,34 @@ class PsdRegNetEstimator:
             z = float(self.net(self._input)[0])
         return Estimate(z * self._std + self._mean, True)
 
+    def run_offline(self, frames: np.ndarray, gap: np.ndarray | None = None,
+                    batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
+        """What :meth:`step` gives for every frame of a recording fed in order, in batches.
+
+        Same stacks, same validity rule (``stack_len`` clean frames since the start or the last
+        gap frame), so the result equals the streaming one up to float rounding; an offline
+        evaluation runs ~10x faster this way. Leaves the streaming state reset.
+        """
+        frames = np.ascontiguousarray(frames, dtype=np.float32)
+        n = len(frames)
+        if frames.ndim != 2 or (n and frames.shape[1] != self.n_bins):
+            raise ValueError(f"frames must have shape (N, {self.n_bins}), got {frames.shape}")
+        gap = np.zeros(n, bool) if gap is None else np.asarray(gap, bool)
+        idx = np.arange(n)
+        last_gap = np.maximum.accumulate(np.where(gap, idx, -1)) if n else idx
+        valid = idx - last_gap >= self.stack_len  # stack_len clean frames after the last gap
+        force = np.zeros(n)
+        ends = np.flatnonzero(valid)
+        window = np.arange(-self.stack_len + 1, 1)
+        with torch.inference_mode():
+            for i in range(0, ends.size, batch):
+                sel = ends[i : i + batch]
+                x = frames[sel[:, None] + window[None, :]].transpose(0, 2, 1)  # (B, F, n), oldest first
+                z = self.net(torch.from_numpy(np.ascontiguousarray(x)).unsqueeze(1)).reshape(-1)
+                force[sel] = z.double().numpy() * self._std + self._mean
+        self.reset()
+        return force, valid
+
 
 def make_estimator(kind: str, bundle: ModelBundle) -> StreamingEstimator:
     """The estimator of ``kind`` (``psdregnet`` or ``baseline``) from one model file."""

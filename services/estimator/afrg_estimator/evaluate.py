@@ -40,7 +40,12 @@ class Pairs:
 
 
 def run_streaming(estimator, frames: np.ndarray, gap: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Feed a trial's frames in order; per frame ``(force_n, valid)``."""
+    """Feed a trial's frames in order; per frame ``(force_n, valid)``.
+
+    An estimator with ``run_offline`` (PSDRegNet) computes the same in batches.
+    """
+    if hasattr(estimator, "run_offline"):
+        return estimator.run_offline(frames, gap)
     estimator.reset()
     n = len(frames)
     gap = np.zeros(n, bool) if gap is None else np.asarray(gap, bool)

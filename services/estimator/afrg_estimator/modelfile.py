@@ -32,8 +32,17 @@ FORMAT_NAME = "afrg-estimator-model"
 FORMAT_VERSION = 1
 
 
+#: The model shipped with the package (package data), trained as docs/estimator.md describes.
+SHIPPED_MODEL = Path(__file__).resolve().parent / "models" / "psdregnet.pt"
+
+
 class ModelFileError(ValueError):
     """A model file that cannot be loaded or does not fit the running encoder."""
+
+
+def default_model_path() -> Path | None:
+    """The shipped model file (the default of `afrg estimator`), or None if it is not installed."""
+    return SHIPPED_MODEL if SHIPPED_MODEL.is_file() else None
 
 
 def settings_dict(settings: Any) -> dict:

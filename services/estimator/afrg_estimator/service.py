@@ -25,7 +25,7 @@ ESTIMATOR_KINDS = ("psdregnet", "baseline")
 class EstimatorSettings:
     """The ``[estimator]`` section."""
 
-    model_path: str = setting("", help="model file written by `afrg train`")
+    model_path: str = setting("", help="model file written by `afrg train` (empty: the shipped model)")
     kind: str = setting("psdregnet", choices=ESTIMATOR_KINDS)
     intra_op_threads: int = setting(1, lo=1, hi=64)
     warmup_runs: int = setting(20, lo=0, hi=10_000)
@@ -50,6 +50,7 @@ class EstimatorAdapter:
         self.n_bins = n_bins
         self.seq = 0
         self.valid_count = 0
+        self.model_path = ""  # where the model was loaded from (for the log)
         self._lock = threading.Lock()  # Zenoh may call back from several threads
 
     def check_band(self, frame: PsdFrame) -> None:
@@ -90,22 +91,25 @@ def build_adapter(settings: EstimatorSettings) -> EstimatorAdapter:
     import torch
 
     from .core import PsdRegNetEstimator, make_estimator, set_intra_op_threads
-    from .modelfile import ModelFileError, load_model
+    from .modelfile import ModelFileError, default_model_path, load_model
 
-    if not settings.model_path:
-        raise ModelFileError("estimator.model_path is required (--model PATH)")
+    model_path = settings.model_path or default_model_path()
+    if not model_path:
+        raise ModelFileError("estimator.model_path is empty and no shipped model is installed (--model PATH)")
     set_intra_op_threads(settings.intra_op_threads)
     try:
         torch.set_num_interop_threads(1)
     except RuntimeError:
         pass  # already fixed by earlier parallel work in this process
-    bundle = load_model(Path(settings.model_path))
+    bundle = load_model(Path(model_path))
     estimator = make_estimator(settings.kind, bundle)
     if isinstance(estimator, PsdRegNetEstimator):
         estimator.warmup(settings.warmup_runs)
     enc = bundle.encoder_settings
-    return EstimatorAdapter(estimator, f_start_hz=float(enc["f_start_hz"]), df_hz=1.0 / float(enc["window_s"]),
-                            n_bins=int(enc["n_bins"]))
+    adapter = EstimatorAdapter(estimator, f_start_hz=float(enc["f_start_hz"]), df_hz=1.0 / float(enc["window_s"]),
+                               n_bins=int(enc["n_bins"]))
+    adapter.model_path = str(model_path)
+    return adapter
 
 
 def main(config: EstimatorConfig) -> int:
@@ -126,6 +130,6 @@ def main(config: EstimatorConfig) -> int:
         svc.add_stats("estimator", lambda: adapter.estimator.name)
         svc.add_stats("valid_estimates", lambda: adapter.valid_count)
         svc.subscribe(svc.keys.audio_psd, PsdFrame, on_frame)
-        svc.log.info("estimating with %s from %s", adapter.estimator.name, config.estimator.model_path)
+        svc.log.info("estimating with %s from %s", adapter.estimator.name, adapter.model_path)
         svc.wait()
     return 0

@@ -248,3 +248,51 @@ def stacks_from_dataset(dataset_path: str | os.PathLike, encoder_settings: Any, 
         trials.append(trial_frames(trial, encoder_settings))
         names.append(trial.name)
     return build_stacks(trials, stack_len=stack_len, names=names)
+
+
+def recalibrate_linear(model_path: str | os.PathLike, dataset_path: str | os.PathLike, out_path: str | os.PathLike,
+                       *, trial_every: int = 3) -> tuple[Path, float, float]:
+    """Least-squares linear recalibration of PSDRegNet's output on training data (beyond the paper).
+
+    A short training run leaves the network shrunk towards the label mean (over-estimating low
+    forces, under-estimating high ones). ``force = a * estimate + b`` is fitted on the frames in
+    contact (``truth/in_contact``, or a measured force above 0.5 N) of every ``trial_every``-th
+    trial of the *training* dataset, and folded exactly into the model file's label mean/std
+    (``mean' = a * mean + b``, ``std' = a * std``): the file format and the service are unchanged.
+    Returns ``(path, a, b)``.
+    """
+    from afrg_audio.encoder import EncoderSettings
+
+    from .core import PsdRegNetEstimator
+    from .dataset import iter_trials, trial_frames
+    from .modelfile import load_model, save_model
+    from .stacks import label_frames
+
+    bundle = load_model(model_path)
+    enc = EncoderSettings.from_dict(bundle.encoder_settings)
+    est = PsdRegNetEstimator(bundle, warmup_runs=0)
+    preds, labels = [], []
+    for i, trial in enumerate(iter_trials(dataset_path)):
+        if i % trial_every:
+            continue
+        d = trial_frames(trial, enc)
+        force, valid = est.run_offline(d["frames"], d["frame_gap"])
+        label, ok = label_frames(d["frame_times_s"], d["force_times_s"], d["force_n"], 0.05)
+        if "in_contact" in trial.truth:
+            contact = np.interp(d["frame_times_s"], trial.truth["t_s"], trial.truth["in_contact"]) > 0.5
+        else:
+            contact = label > 0.5
+        keep = valid & ok & contact
+        preds.append(force[keep])
+        labels.append(label[keep])
+    x, y = np.concatenate(preds), np.concatenate(labels)
+    if x.size < 100:
+        raise ValueError(f"only {x.size} frames in contact to recalibrate on")
+    a, b = np.polyfit(x, y, 1)
+    meta = dict(bundle.metadata)
+    meta["output_calibration"] = {"a": float(a), "b": float(b), "frames": int(x.size), "trial_every": trial_every,
+                                  "dataset_path": str(dataset_path),
+                                  "label_mean_n_before": bundle.label_mean_n, "label_std_n_before": bundle.label_std_n}
+    path = save_model(out_path, bundle.net, label_mean_n=a * bundle.label_mean_n + b, label_std_n=a * bundle.label_std_n,
+                      encoder_settings=bundle.encoder_settings, baseline=bundle.baseline, metadata=meta)
+    return path, float(a), float(b)

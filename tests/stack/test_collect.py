@@ -1,0 +1,125 @@
+"""`afrg dataset collect`: the paper's protocol on the simulated cell, recorded trial by trial, resumable."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from afrg_estimator.dataset import DatasetRecorder, iter_trials, read_trial
+from afrg_shared.procs import afrg_argv
+from afrg_stack.collect import CollectError, CollectSettings, collect, plan_trials
+
+SHORT = dict(total_s=4.0, trial_s=1.0, targets_n=(2.0, 4.0), workers=1)
+
+
+def test_the_default_plan_is_the_papers_protocol_balanced_over_modes_and_levels():
+    from afrg_shared.cell import CellGeometry
+
+    settings = CollectSettings()
+    specs = plan_trials(settings, CellGeometry())
+    assert sum(s.contact_s for s in specs) == pytest.approx(1400.0)
+    combos = {(s.mode, s.target_force_n) for s in specs}
+    assert combos == {(m, t) for m in ("continuous", "intermittent") for t in (2.0, 3.0, 4.0, 5.0, 7.0)}
+    # the first ten trials already cover every combination (a partial run is balanced)
+    assert {(s.mode, s.target_force_n) for s in specs[:10]} == combos
+    # trials differ in point, seed and acoustic conditions, within the configured ranges
+    assert len({s.scenario_seed for s in specs}) == len(specs)
+    assert len({s.point_m for s in specs}) == len(specs)
+    for s in specs:
+        assert settings.disc_sharpness[0] <= s.disc_sharpness <= settings.disc_sharpness[1]
+        assert settings.ambient_noise_db[0] <= s.ambient_noise_db <= settings.ambient_noise_db[1]
+        assert (s.ramp_s > 0) == (s.mode == "continuous")
+    # the plan is a function of the seed only
+    assert plan_trials(settings, CellGeometry()) == specs
+    assert plan_trials(CollectSettings(seed=1), CellGeometry()) != specs
+
+
+def test_a_short_collect_records_every_trial_with_modes_logs_and_metadata(tmp_path):
+    out = tmp_path / "ds"
+    summary = collect(out, CollectSettings(**SHORT), progress=False)
+    assert summary["trials"] == 4 and summary["recorded_now"] == 4
+    trials = {t.name: t for t in iter_trials(out)}
+    assert sorted((t.mode, t.target_force_n) for t in trials.values()) == [
+        ("continuous", 2.0), ("continuous", 4.0), ("intermittent", 2.0), ("intermittent", 4.0)]
+    for t in trials.values():
+        meta = t.metadata
+        assert meta["scenario"]["material"] == "aa6061" and meta["scenario"]["ambient_noise_db"] > 0
+        assert meta["controller"]["feedback"] == "ft" and meta["trial"]["name"] == t.name
+        # audio and force log cover the same span of simulation time
+        audio_end = t.audio_start_time_s + t.audio.size / t.audio_sample_rate_hz
+        assert abs(audio_end - t.force_t_s[-1]) < 0.02
+        assert abs(t.audio_start_time_s - t.force_t_s[0]) < 0.02
+        assert t.robot["q_rad"].shape == (t.force_t_s.size, 6)
+        assert np.all(np.diff(t.force_t_s) > 0)
+        # the tool touched the work and came off it again
+        assert t.truth["fn_true_n"].max() > 0.8 * t.target_force_n
+        assert t.truth["fn_true_n"][0] == 0.0 and t.truth["fn_true_n"][-1] == 0.0
+
+    def rise(t):  # true force 0.3 s after contact, as a share of the target
+        fn, time_s = t.truth["fn_true_n"], t.truth["t_s"]
+        touch = time_s[np.argmax(fn > 0.5)]
+        return float(np.interp(touch + 0.3, time_s, fn)) / t.target_force_n
+
+    by = {(t.mode, t.target_force_n): t for t in trials.values()}
+    # intermittent: stepped, nearly there after 0.3 s; continuous: still low on its ramp
+    assert rise(by[("intermittent", 4.0)]) > 0.6
+    assert rise(by[("continuous", 4.0)]) < 0.45
+
+
+def test_a_killed_collect_keeps_its_completed_trials_and_the_rerun_skips_them(tmp_path):
+    out = tmp_path / "ds"
+    argv = afrg_argv("dataset", "collect", "--out", str(out), "--no-progress",
+                     "--set", "dataset.total_s=6", "--set", "dataset.trial_s=1.5",
+                     "--set", "dataset.targets_n=[2.0, 4.0]", "--set", "dataset.workers=1")
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=os.environ.copy())
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            if list(out.glob("*.h5")) and list(out.glob("*.h5.partial")):
+                break  # one trial complete, the next one half written
+            time.sleep(0.02)
+        assert proc.poll() is None, proc.stderr.read().decode()
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+        proc.stderr.close()
+    complete = {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in out.glob("*.h5")}
+    assert 1 <= len(complete) < 4
+    for name in complete:
+        read_trial(out / name)  # readable despite the kill
+    assert list(out.glob("*.h5.partial"))
+
+    settings = CollectSettings(total_s=6.0, trial_s=1.5, targets_n=(2.0, 4.0), workers=1)
+    summary = collect(out, settings, progress=False)
+    assert summary["skipped"] == len(complete)
+    assert summary["recorded_now"] == 4 - len(complete)
+    assert not list(out.glob("*.h5.partial"))
+    # the completed trials were not rewritten
+    for name, stamp in complete.items():
+        p = out / name
+        assert (p.stat().st_ino, p.stat().st_mtime_ns) == stamp
+    assert len(list(iter_trials(out))) == 4
+    assert collect(out, settings, progress=False)["recorded_now"] == 0
+
+    # resuming with other settings would mix two datasets: refused
+    with pytest.raises(CollectError, match="other settings"):
+        collect(out, CollectSettings(total_s=6.0, trial_s=1.5, targets_n=(2.0, 4.0), seed=9), progress=False)
+    assert json.loads((out / "collect.json").read_text())["settings"]["seed"] == 0
+
+
+def test_collect_is_reachable_from_the_estimators_dataset_command(tmp_path):
+    out = subprocess.run(afrg_argv("dataset", "collect", "--help"), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "--out" in out.stdout and "resum" in out.stdout.lower()
+    bad = subprocess.run(afrg_argv("dataset", "collect", "--out", str(tmp_path / "x"),
+                                   "--set", "dataset.trial_s=0"), capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "trial_s" in bad.stderr
