@@ -201,14 +201,22 @@ class Service:
         """A typed publisher on ``key``.
 
         ``express`` sends each message at once (no batching: lowest latency). ``block`` makes a
-        full transmit queue wait instead of dropping. Streams default to dropping: a consumer in
-        the control loop is never more than a tick behind, so only a slow bystander (telemetry)
-        can fill a queue, and it must not stall the cell. Zenoh even closes a link whose
-        blocking queue stays full. Use ``block=True`` for rare messages that must arrive.
+        full transmit queue wait instead of dropping: for messages that must arrive. Streams of
+        the control loop use :meth:`loop_publisher`, which chooses by the time mode.
         """
         pub = TypedPublisher(self, key, express, block)
         self._declared.append(pub)
         return pub
+
+    def loop_publisher(self, key: str) -> TypedPublisher:
+        """A publisher for a stream of the control loop (audio, PSD, estimate, state, command).
+
+        Lock-step must lose nothing: one lost PSD frame empties the estimator's 40-frame stack
+        and trips the controller's watchdog, so a full queue waits (a slow bystander such as the
+        telemetry bridge then paces the simulation instead of breaking it). Real time prefers
+        fresh data to complete data: a full queue drops, and the receivers flag the gap.
+        """
+        return self.publisher(key, block=self.settings.time.mode == "lockstep")
 
     def subscribe(self, key: str, msg_type: type[M], callback: Callable[[M], None]) -> None:
         """Subscribe to ``key``; ``callback`` only ever sees valid ``msg_type`` messages.

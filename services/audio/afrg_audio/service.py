@@ -64,7 +64,7 @@ def open_source(config: AudioServiceConfig, service: Service, *, device_backend=
 def encoding_sink(config: AudioServiceConfig, service: Service, mode: str) -> tuple[BlockSink, PsdFramer]:
     """Blocks -> PsdFrames published on audio/psd."""
     framer = PsdFramer(PsdStream(config.encoder_settings(), max_gap_fill_s=config.audio.max_gap_fill_s), mode)
-    pub = service.publisher(service.keys.audio_psd)
+    pub = service.loop_publisher(service.keys.audio_psd)
     lock = threading.Lock()  # the core is single-threaded; Zenoh may call from several threads
 
     def on_block(block: AudioBlock) -> None:

@@ -43,9 +43,10 @@ class ControllerSettings:
                                     help="feedback or robot state older than this many periods -> retract")
     realtime_watchdog_periods: int = setting(4, lo=1, hi=100,
                                              help="the same in real-time mode, where arrival jitters")
-    feedback_wait_s: float = setting(0.25, lo=0.0, hi=10.0,
+    feedback_wait_s: float = setting(0.5, lo=0.0, hi=10.0,
                                      help="lock-step: how long to wait for a tick's feedback before "
-                                          "answering with the stale one")
+                                          "answering with the stale one (below time.lockstep_timeout_s, "
+                                          "so the simulator does not give up on the command first)")
     max_depth_m: float = setting(0.003, lo=0.0, hi=0.05,
                                  help="TCP may not go deeper than this below the unground top")
     workspace_edge_margin_m: float = setting(0.03, lo=0.0, hi=0.5, help="x margin beyond the edge ends")

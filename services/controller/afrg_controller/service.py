@@ -56,7 +56,7 @@ class ControllerNode:
         self.now_s = 0.0
         self.cmd_seq = 0
         self.estimator_name = self.settings.feedback_estimator
-        self.commands = service.publisher(service.keys.robot_command)
+        self.commands = service.loop_publisher(service.keys.robot_command)
         self.events = service.publisher(service.keys.job_events, block=True)
         service.subscribe(service.keys.robot_state, RobotState, self._on_robot_state)
         service.subscribe(service.keys.force_measured, Wrench, self._on_wrench)

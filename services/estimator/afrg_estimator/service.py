@@ -116,7 +116,7 @@ def main(config: EstimatorConfig) -> int:
     """Run the estimator service until SIGTERM/SIGINT."""
     adapter = build_adapter(config.estimator)
     with Service("estimator", config) as svc:
-        pub = svc.publisher(svc.keys.force_estimate)
+        pub = svc.loop_publisher(svc.keys.force_estimate)
 
         def on_frame(frame: PsdFrame) -> None:
             try:

@@ -92,9 +92,7 @@ class RobotSimRunner:
         self.late_periods = 0
         self.hold = np.zeros(6)
         keys = svc.keys
-        # Dropping (the default) only ever hits a consumer outside the loop (see Service.publisher);
-        # a loss inside the loop shows up as a lock-step miss.
-        self._pubs = [svc.publisher(k) for k in
+        self._pubs = [svc.loop_publisher(k) for k in
                       (keys.audio_raw, keys.force_measured, keys.process_truth, keys.robot_state)]
         svc.subscribe(keys.robot_command, JointCommand, lambda c: self.inbox.put(c, self.tick))
         svc.add_stats("ticks", lambda: self.tick)
