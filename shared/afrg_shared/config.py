@@ -313,7 +313,9 @@ class TimeSettings:
 
     mode: str = setting("lockstep", choices=("lockstep", "realtime"))
     control_rate_hz: float = setting(100.0, lo=1.0, hi=2000.0)
-    lockstep_timeout_s: float = setting(1.0, lo=0.001, hi=60.0,
+    # Lock-step is simulated time: a late message must not change the result, so the waits are
+    # long; they only bound how long a dead peer can stall the cell.
+    lockstep_timeout_s: float = setting(5.0, lo=0.001, hi=60.0,
                                         help="robot_sim waits this long for a tick's command")
 
 

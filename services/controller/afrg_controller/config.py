@@ -43,7 +43,7 @@ class ControllerSettings:
                                     help="feedback or robot state older than this many periods -> retract")
     realtime_watchdog_periods: int = setting(4, lo=1, hi=100,
                                              help="the same in real-time mode, where arrival jitters")
-    feedback_wait_s: float = setting(0.5, lo=0.0, hi=10.0,
+    feedback_wait_s: float = setting(2.0, lo=0.0, hi=10.0,
                                      help="lock-step: how long to wait for a tick's feedback before "
                                           "answering with the stale one (below time.lockstep_timeout_s, "
                                           "so the simulator does not give up on the command first)")

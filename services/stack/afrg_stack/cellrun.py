@@ -29,10 +29,19 @@ import numpy as np
 from afrg_shared.messages import JobRequest, JobStatus
 
 TERMINAL_STATES = ("done", "failed", "refused", "stopped")
+#: Lock-step waits of the experiments' stack. The defaults (controller 0.25 s for the tick's
+#: feedback, robot_sim 1 s for the command) keep an interactive stack responsive when a service
+#: dies; on this shared 2-core machine an estimator sometimes needs longer than 0.25 s for one
+#: frame, and the controller then steps on the previous estimate: the run is no longer the
+#: deterministic lock-step run. Long waits cost nothing while every service is alive.
+FEEDBACK_WAIT_S = 5.0
+LOCKSTEP_TIMEOUT_S = 15.0
 #: in-process default: idle ticks before the first job (the estimators' stacks fill meanwhile)
 DEFAULT_FIRST_IDLE_TICKS = 60
-#: in-process default: idle ticks between jobs
-DEFAULT_IDLE_TICKS = 20
+#: idle ticks between jobs (both backends wait at least this long): the arm comes to rest to the
+#: last bit after a retract, so the robot state a new job starts from does not depend on whether
+#: the stack's controller handled the request before or after the next tick's state arrived
+DEFAULT_IDLE_TICKS = 150
 
 
 @dataclass(frozen=True)
@@ -174,7 +183,7 @@ def run_in_process(spec: CellRunSpec, *, start_ticks: Sequence[int] | None = Non
             return obs.wrench.normal_force_n
         return values.get("psdregnet" if spec.feedback == "acoustic" else "baseline")
 
-    loop = ClosedLoop(controller, cell, feedback=feedback)
+    loop = ClosedLoop(controller, _ServiceClock(cell, rate), feedback=feedback)
     statuses: list[JobStatus] = []
     used_ticks: list[int] = []
     for j, request in enumerate(spec.jobs):
@@ -211,6 +220,29 @@ def run_in_process(spec: CellRunSpec, *, start_ticks: Sequence[int] | None = Non
         start_ticks=used_ticks, wall_s=time.perf_counter() - wall0)
 
 
+class _ServiceClock:
+    """The cell with observations stamped ``tick / rate``, the clock the services use.
+
+    The simulator stamps ``tick * period``; the controller service stamps its inputs and steps
+    with ``tick / rate``. The two differ in the last bit, which a line job's reference
+    (``start + v_f (t - t_grind)``) turns into a different trajectory.
+    """
+
+    def __init__(self, cell, rate_hz: float) -> None:
+        self.cell = cell
+        self.rate_hz = rate_hz
+
+    def _stamp(self, obs):
+        obs.t = obs.tick / self.rate_hz
+        return obs
+
+    def reset(self):
+        return self._stamp(self.cell.reset())
+
+    def step(self, dq):
+        return self._stamp(self.cell.step(dq))
+
+
 def _dedupe(statuses: list[JobStatus]) -> list[JobStatus]:
     seen, out = set(), []
     for s in statuses:
@@ -244,12 +276,14 @@ class LoopbackStack:
                          control_rate_hz=s.control_rate_hz, model=s.model_path, cell=self.cell, out=self.log_dir)
         waits = ["audio", "controller"] + (["estimator"] if s.estimators else [])
         sim = service_argv("robot_sim", opts, self.endpoint) + [
-            "--set", "robot_sim.wait_for_services=[" + ",".join(f'"{w}"' for w in waits) + "]"]
+            "--set", "robot_sim.wait_for_services=[" + ",".join(f'"{w}"' for w in waits) + "]",
+            "--set", f"time.lockstep_timeout_s={LOCKSTEP_TIMEOUT_S}"]
         out = [("robot_sim", sim), ("audio", service_argv("audio", opts, self.endpoint))]
         for kind in s.estimators:
             kind_opts = dataclasses.replace(opts, feedback="baseline" if kind == "baseline" else "acoustic")
             out.append((f"estimator_{kind}", service_argv("estimator", kind_opts, self.endpoint)))
-        out.append(("controller", service_argv("controller", opts, self.endpoint)))
+        out.append(("controller", service_argv("controller", opts, self.endpoint) + [
+            "--set", f"controller.feedback_wait_s={FEEDBACK_WAIT_S}"]))
         return out
 
     def __enter__(self) -> "LoopbackStack":
@@ -363,13 +397,17 @@ def run_on_stack(spec: CellRunSpec, log_dir: Path, *, progress: Callable[[float]
                         120.0, 0.1) or stack.dead():
             raise RuntimeError(f"{spec.name}: no valid estimates (dead: {stack.dead()})")
         start_ticks: list[int] = []
-        done_tick = [0]
+        done_tick = [0]  # newest tick reported to the progress callback
+        job_end_tick = 0
 
         def newest_tick() -> int:
             with recorder._lock:
                 return max(recorder.trace.t_of_tick, default=0)
 
-        for request in spec.jobs:
+        for j, request in enumerate(spec.jobs):
+            rest = DEFAULT_FIRST_IDLE_TICKS if j == 0 else job_end_tick + DEFAULT_IDLE_TICKS
+            if not wait_for(lambda: newest_tick() >= rest or bool(stack.dead()), 120.0, 0.05) or stack.dead():
+                raise RuntimeError(f"{spec.name}: the cell stopped ticking (dead: {stack.dead()})")
             reply = request_job(stack.session, stack.keys, request, timeout_s=10.0, ready_timeout_s=30.0)
             if reply.state in ("refused", "failed"):
                 raise RuntimeError(f"{spec.name}: job {request.job_id} {reply.state}: {reply.reason}")
@@ -386,25 +424,23 @@ def run_on_stack(spec: CellRunSpec, log_dir: Path, *, progress: Callable[[float]
                 if final is None and (time.monotonic() > deadline or stack.dead()):
                     raise RuntimeError(f"{spec.name}: job {request.job_id} did not finish "
                                        f"(dead services: {stack.dead()}; logs in {log_dir})")
+            job_end_tick = int(round(final.t * rate))
         # the estimators lag the loop when they do not pace it (F/T feedback): let them catch up
         end_tick = newest_tick()
         wait_for(lambda: all(extra.seen.get(k, -1) >= end_tick for k in spec.estimators), 30.0, 0.1)
         recorder.close()
         extra.close()
-        missed = {}
-        try:
-            from afrg_shared.runtime import query_stats
+        from afrg_shared.runtime import query_stats
 
-            missed = query_stats(stack.session, stack.keys, "robot_sim") or {}
-        except Exception:  # stats are a diagnostic only
-            missed = {}
+        missed = query_stats(stack.session, stack.keys, "robot_sim") or {}
+        ctl = query_stats(stack.session, stack.keys, "controller") or {}
     tr = recorder.trace
     ticks = np.array(sorted(k for k in tr.t_of_tick if k <= end_tick), dtype=int)
     lt = tr.last_truth
     depth = np.asarray(lt.depth_mm, dtype=float) if lt is not None else np.zeros(0)
     est_name = {"psdregnet": "psdregnet", "baseline": "baseline"}
     return RunRecord(
-        spec=spec, backend="stack", ticks=ticks, t_s=np.array([tr.t_of_tick[int(k)] for k in ticks]),
+        spec=spec, backend="stack", ticks=ticks, t_s=ticks / rate,
         measured_n=_series(tr.measured, ticks), fn_true_n=_series(tr.truth_fn, ticks),
         mu=_series(extra.mu, ticks), sharpness=_series(extra.sharpness, ticks),
         tool_speed_rad_s=_series(tr.tool_speed, ticks),
@@ -412,8 +448,20 @@ def run_on_stack(spec: CellRunSpec, log_dir: Path, *, progress: Callable[[float]
         statuses=_dedupe(list(tr.statuses)),
         depth_x_mm=_depth_axis(lt.depth_x0_m, lt.depth_dx_m, depth.size) if lt is not None else np.zeros(0),
         depth_mm=depth, start_ticks=start_ticks, wall_s=time.perf_counter() - wall0,
-        extra={"lockstep_misses": int(missed.get("lockstep_misses", 0)) if isinstance(missed, dict) else 0,
-               "invalid_messages": tr.invalid})
+        extra={"lockstep_misses": _stat(missed, "lockstep_misses"), "stale_commands": _stat(missed, "stale_commands"),
+               "controller_rejected_feedback": _stat(ctl, "rejected_feedback"), "invalid_messages": tr.invalid})
+
+
+def _stat(stats, name: str) -> int | None:
+    """A counter from a stats reply (flat or nested one level by section); None if absent."""
+    if not isinstance(stats, dict):
+        return None
+    if name in stats:
+        return int(stats[name])
+    for value in stats.values():
+        if isinstance(value, dict) and name in value:
+            return int(value[name])
+    return None
 
 
 def run(spec: CellRunSpec, *, in_process: bool, log_dir: Path, progress=None) -> RunRecord:

@@ -18,6 +18,7 @@ import json
 import math
 import platform
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +29,7 @@ import numpy as np
 from afrg_shared.cli import Command
 from afrg_shared.config import ConfigError, load_config, section, setting, to_dict
 from afrg_shared.messages import JobRequest, JobStatus
-from afrg_shared.metrics import line_residual_mm, linearity_r2, rmse, step_response_metrics
+from afrg_shared.metrics import force_metrics, line_residual_mm, linearity_r2, rmse
 
 from .cellrun import CellRunSpec, RunRecord, run_in_process, run_on_stack
 
@@ -173,6 +174,9 @@ def plan_wear(cfg: ExperimentConfig, seed: int, model: str) -> list[CellRunSpec]
     return specs
 
 
+#: supplementary steady-state window of the force-control report: from 3 s after contact
+LATE_SETTLE_S = 3.0
+
 PLANS = {"force-estimation": plan_force_estimation, "force-control": plan_force_control, "wear": plan_wear}
 
 
@@ -187,6 +191,13 @@ class PassWindow:
     grind_s: float
     end_s: float  # start of the retract (or the job's end)
     state: str  # the job's final state
+
+
+def metrics_settle_s() -> float:
+    """The steady-state window starts this long after contact, as in the controller's job metrics."""
+    from afrg_controller.config import ControllerSettings
+
+    return float(ControllerSettings().metrics_settle_s)
 
 
 def pass_windows(statuses: Sequence[JobStatus], job_id: str) -> list[PassWindow]:
@@ -277,7 +288,7 @@ def analyze_force_estimation(records: list[RunRecord], cfg: ExperimentConfig) ->
             lvl[f"{prefix}bias_n"] = float(np.mean(est[m] - rec.measured_n[m])) if m.any() else float("nan")
             all_pairs[kind][0].append(est[m])
             all_pairs[kind][1].append(rec.measured_n[m])
-        lvl["passes"] = len(wins)
+        lvl["passes"] = sum(len(pass_windows(rec.statuses, j.job_id)) for j in rec.spec.jobs)
         lvl["jobs_done"] = all(rec.final_status(j.job_id) is not None and rec.final_status(j.job_id).state == "done"
                                for j in rec.spec.jobs)
         levels[f"{target:g}"] = lvl
@@ -378,6 +389,7 @@ def _line_depth(rec: RunRecord, job: JobRequest, window: PassWindow, geometry, s
 
 def analyze_force_control(records: list[RunRecord], cfg: ExperimentConfig) -> dict:
     geometry = _geometry(records[0].spec.scenario_path)
+    settle = metrics_settle_s()
     per_target: dict = {}
     for rec in records:
         job = rec.spec.jobs[0]
@@ -387,10 +399,17 @@ def analyze_force_control(records: list[RunRecord], cfg: ExperimentConfig) -> di
         if wins:
             w = wins[0]
             have = np.isfinite(rec.measured_n)
-            step = step_response_metrics(rec.t_s[have], rec.measured_n[have], job.target_force_n, w.contact_s, w.end_s)
+            step = force_metrics(rec.t_s[have], rec.measured_n[have], job.target_force_n, settle_s=settle,
+                                 start_s=w.contact_s, end_s=w.end_s)
             row.update({k: step[k] for k in ("steady_state_error_n", "force_std_n", "rise_time_s", "overshoot_pct",
-                                             "steady_mean_n", "steady_window_s")})
-            true = step_response_metrics(rec.t_s, rec.fn_true_n, job.target_force_n, w.contact_s, w.end_s)
+                                             "mean_force_n", "max_force_n", "window_s")})
+            # the same figures with a longer settle: a slower rise (acoustic) otherwise counts in the std
+            late = force_metrics(rec.t_s[have], rec.measured_n[have], job.target_force_n, settle_s=LATE_SETTLE_S,
+                                 start_s=w.contact_s, end_s=w.end_s)
+            row["steady_state_error_after_3s_n"] = late["steady_state_error_n"]
+            row["force_std_after_3s_n"] = late["force_std_n"]
+            true = force_metrics(rec.t_s, rec.fn_true_n, job.target_force_n, settle_s=settle, start_s=w.contact_s,
+                                 end_s=w.end_s)
             row["true_steady_state_error_n"] = true["steady_state_error_n"]
             row["true_force_std_n"] = true["force_std_n"]
             fb = rec.estimates.get({"acoustic": "psdregnet", "baseline": "baseline"}.get(rec.spec.feedback, ""))
@@ -442,8 +461,8 @@ def plot_force_control(records: list[RunRecord], metrics: dict, out: Path) -> li
                 k = ipk[np.nanargmax(ff[ipk])]
                 ax.plot(tt[k], ff[k], "v", color="tab:purple")
                 ax.text(tt[k] + 0.3, ff[k], f"overshoot {row['overshoot_pct']:.1f} %", color="tab:purple", fontsize=8)
-            if math.isfinite(row.get("steady_mean_n", math.nan)):
-                ax.axhline(row["steady_mean_n"], color="tab:blue", lw=0.8, ls=":")
+            if math.isfinite(row.get("mean_force_n", math.nan)):
+                ax.axhline(row["mean_force_n"], color="tab:blue", lw=0.8, ls=":")
                 ax.text(t[-1] * 0.55, target + 0.35, f"SSE {row['steady_state_error_n']:.3f} N, "
                         f"std {row['force_std_n']:.3f} N", fontsize=9)
             ax.set_ylim(0, target * 1.6)
@@ -479,7 +498,7 @@ def plot_force_control(records: list[RunRecord], metrics: dict, out: Path) -> li
 
 def analyze_wear(records: list[RunRecord], cfg: ExperimentConfig) -> dict:
     geometry = _geometry(records[0].spec.scenario_path)
-    settle = 2.0
+    settle = metrics_settle_s()
     methods: dict = {}
     for rec in records:
         job = rec.spec.jobs[0]
@@ -496,15 +515,19 @@ def analyze_wear(records: list[RunRecord], cfg: ExperimentConfig) -> dict:
                            "mu_start": window_mean(rec.t_s, rec.mu, w.contact_s, w.contact_s + 0.5),
                            "mu_end": window_mean(rec.t_s, rec.mu, b - 0.5, b),
                            "contact_s": w.contact_s, "end_s": w.end_s})
-        ground = [d for d in depths if math.isfinite(d) and d > 0]
+        # a job the safety layer ended early leaves a trial cut short and the rest unground: the
+        # spread is over the trials that ran their full time (all of them, or it is flagged)
+        complete = [i for i, w in enumerate(wins) if w.end_s - w.contact_s >= job.duration_s - 0.05]
+        full = [depths[i] for i in complete]
         methods.setdefault(rec.spec.feedback, []).append({
             "seed": rec.spec.seed, "job_state": final.state if final else "unknown",
-            "job_reason": final.reason if final else "", "depths_mm": depths,
-            "spread_mm": float(max(ground) - min(ground)) if len(ground) == len(depths) else float("nan"),
-            "trials": trials})
+            "job_reason": final.reason if final else "", "depths_mm": depths, "trials_complete": len(complete),
+            "spread_mm": float(max(full) - min(full)) if len(full) >= 2 else float("nan"),
+            "all_trials_complete": len(complete) == len(depths), "trials": trials})
     out: dict = {"methods": methods, "points_m": [float(p) for p in records[0].spec.jobs[0].points_m]}
     for method, reps in methods.items():
         spreads = [r["spread_mm"] for r in reps]
+        out[f"{method}_all_trials_complete"] = all(r["all_trials_complete"] for r in reps)
         out[f"{method}_depth_spread_mm"] = float(np.mean(spreads))
         out[f"{method}_depth_spread_std_mm"] = float(np.std(spreads))
         out[f"{method}_depths_mean_mm"] = np.mean([r["depths_mm"] for r in reps], axis=0).tolist()
@@ -514,6 +537,7 @@ def analyze_wear(records: list[RunRecord], cfg: ExperimentConfig) -> dict:
         out["afrg_depth_spread_mm"] = out.pop("acoustic_depth_spread_mm")
         out["afrg_depth_spread_std_mm"] = out.pop("acoustic_depth_spread_std_mm")
         out["afrg_depths_mean_mm"] = out.pop("acoustic_depths_mean_mm")
+        out["afrg_all_trials_complete"] = out.pop("acoustic_all_trials_complete")
         drift, est_dev = [], []
         for r in methods["acoustic"]:
             tr = r["trials"]
@@ -522,9 +546,14 @@ def analyze_wear(records: list[RunRecord], cfg: ExperimentConfig) -> dict:
                 est_dev.append(max(abs(x["estimate_mean_n"] - cfg.wear.target_n) for x in tr))
         out["afrg_true_force_drift_n"] = float(np.mean(drift)) if drift else float("nan")
         out["afrg_estimate_max_deviation_n"] = float(np.mean(est_dev)) if est_dev else float("nan")
+    for method, reps in methods.items():  # how far the disc wore: μ at the first contact, at the last retract
+        firsts = [r["trials"][0]["mu_start"] for r in reps if r["trials"]]
+        lasts = [r["trials"][-1]["mu_end"] for r in reps if r["trials"]]
+        out[f"{'afrg' if method == 'acoustic' else method}_mu_first_last"] = [
+            float(np.mean(firsts)) if firsts else float("nan"), float(np.mean(lasts)) if lasts else float("nan")]
     if "ft" in methods and "afrg_depth_spread_mm" in out:
         a = out["afrg_depth_spread_mm"]
-        out["spread_ratio"] = float(out["ft_depth_spread_mm"] / a) if a > 0 else float("inf")
+        out["spread_ratio"] = float(out["ft_depth_spread_mm"] / a) if a > 0 else float("nan")
     return out
 
 
@@ -583,7 +612,7 @@ def plot_wear(records: list[RunRecord], metrics: dict, out: Path) -> list[str]:
 
 
 def run_specs(specs: list[CellRunSpec], out: Path, *, in_process: bool, progress: bool, desc: str,
-              start_ticks: dict[str, Sequence[int]] | None = None) -> list[RunRecord]:
+              start_ticks: dict[str, Sequence[int]] | None = None, log_dir: Path | None = None) -> list[RunRecord]:
     """Run every spec on the chosen backend, one after another, with one progress bar.
 
     ``start_ticks`` (in process only): per run name, the ticks its jobs start at (as a stack
@@ -608,7 +637,7 @@ def run_specs(specs: list[CellRunSpec], out: Path, *, in_process: bool, progress
             if in_process:
                 rec = run_in_process(spec, progress=tick, start_ticks=(start_ticks or {}).get(spec.name))
             else:
-                rec = run_on_stack(spec, out / "logs" / spec.name, progress=tick)
+                rec = run_on_stack(spec, (log_dir or out / "logs") / spec.name, progress=tick)
             records.append(rec)
     finally:
         bar.close()
@@ -650,12 +679,14 @@ def report_force_control(m: dict, cfg: ExperimentConfig) -> list[str]:
     p = PAPER["force-control"]
     lines = [f"A line along the whole edge ({m['line_length_m'] * 1e3:.0f} mm at {m['feed_rate_m_s'] * 1e3:.2f} mm/s) "
              f"on `{cfg.force_control.scenario}`, measured by the F/T sensor; steady-state window from 1 s after "
-             "the 90 % crossing to the retract (afrg_shared.metrics).", "",
-             "| target | feedback | SSE (N) | std (N) | rise (s) | overshoot (%) | depth mean (mm) | depth R² | "
-             "depth residual (µm) | slope (mm/100 mm) | state |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "contact to the retract (afrg_shared.metrics.force_metrics, as the controller's job results).", "",
+             "| target | feedback | SSE (N) | std (N) | SSE / std from 3 s (N) | rise (s) | overshoot (%) | "
+             "depth mean (mm) | depth R² | depth residual (µm) | slope (mm/100 mm) | state |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for target, rows in m["per_target"].items():
         for fb, r in rows.items():
             lines.append(f"| {target} N | {fb} | {_fmt(r.get('steady_state_error_n'))} | {_fmt(r.get('force_std_n'))} | "
+                         f"{_fmt(r.get('steady_state_error_after_3s_n'))} / {_fmt(r.get('force_std_after_3s_n'))} | "
                          f"{_fmt(r.get('rise_time_s'), 2)} | {_fmt(r.get('overshoot_pct'), 1)} | "
                          f"{_fmt(r.get('depth_mean_mm'))} | {_fmt(r.get('depth_linearity_r2'))} | "
                          f"{_fmt((r.get('depth_line_residual_mm') or math.nan) * 1e3, 1)} | "
@@ -695,10 +726,19 @@ def report_wear(m: dict, cfg: ExperimentConfig) -> list[str]:
                          f"{_fmt(r['spread_mm'])} | {', '.join(_fmt(t['true_force_mean_n'], 2) for t in r['trials'])} | "
                          f"{', '.join(_fmt(t['mu_end'], 2) for t in r['trials'])} | {r['job_state']} |")
     ratio = m.get("spread_ratio", math.nan)
-    lines += ["", f"Spread ratio {_fmt(ratio, 1)} ({'meets' if ratio >= 4 else 'does not meet'} SPEC's >= 4x). "
-              "The simulator's wear calibration (docs/robot_sim.md, 'Calibration') bounds the F/T spread: μ falls "
-              "0.55 -> ~0.34 over five trials, which gives ~0.13 mm under an ideal force servo, not the paper's "
-              "0.38 mm (more wear would push the true force under AFRG past the 7 N hard limit).",
+    mu = m.get("ft_mu_first_last", [math.nan, math.nan])
+    for method in m["methods"]:
+        key = "afrg" if method == "acoustic" else method
+        if not m.get(f"{key}_all_trials_complete", True):
+            why = sorted({r["job_reason"] for r in m["methods"][method] if not r["all_trials_complete"]})
+            lines += ["", f"**{method} feedback: not every trial ran its full time** (the controller's safety layer "
+                      f"ended the job: {'; '.join(why)}); spreads are over the completed trials only."]
+    lines += ["", f"Spread ratio {_fmt(ratio, 1)} ({'meets' if ratio >= 4 else 'does not meet'} SPEC's >= 4x "
+              f"and the paper's ~4x). Under F/T feedback μ fell from {_fmt(mu[0], 2)} at the first contact to "
+              f"{_fmt(mu[1], 2)} at the last retract (mean over repetitions). The F/T spread is bounded by how far "
+              "the simulated disc wears (docs/robot_sim.md, 'Calibration': five 30 s trials take μ from 0.55 to "
+              "~0.34, ~0.13 mm spread under an ideal force servo, where the paper measured 0.38 mm; more wear "
+              "would push the true force under AFRG past the 7 N hard limit).",
               "", "![depths](wear_depths.png)", "", "![forces](wear_forces.png)"]
     return lines
 
@@ -708,15 +748,17 @@ REPORTS = {"force-estimation": report_force_estimation, "force-control": report_
 
 def run_experiment(name: str, out: Path, cfg: ExperimentConfig, *, seed: int, model: str, in_process: bool,
                    progress: bool = True, command: str = "",
-                   start_ticks: dict[str, Sequence[int]] | None = None) -> dict:
+                   start_ticks: dict[str, Sequence[int]] | None = None, log_dir: Path | None = None) -> dict:
     """Run one experiment into ``out``; returns its metrics (also in ``out/metrics.json``).
 
-    ``start_ticks``: see :func:`run_specs` (replaying a stack run in process).
+    ``start_ticks``: see :func:`run_specs` (replaying a stack run in process). ``log_dir``: the
+    services' logs, one directory per cell run (default ``out/logs``).
     """
     out.mkdir(parents=True, exist_ok=True)
     specs = PLANS[name](cfg, seed, model)
     wall0 = time.perf_counter()
-    records = run_specs(specs, out, in_process=in_process, progress=progress, desc=name, start_ticks=start_ticks)
+    records = run_specs(specs, out, in_process=in_process, progress=progress, desc=name, start_ticks=start_ticks,
+                        log_dir=log_dir)
     wall = time.perf_counter() - wall0
     if name == "force-estimation":
         metrics, cat = analyze_force_estimation(records, cfg)
@@ -730,7 +772,7 @@ def run_experiment(name: str, out: Path, cfg: ExperimentConfig, *, seed: int, mo
     section_name = name.replace("-", "_")
     metrics.update({
         "experiment": name, "backend": "in-process" if in_process else "stack (services over Zenoh, lock-step)",
-        "seed": seed, "model": model, "command": command, "wall_s": wall,
+        "seed": seed, "model": model, "model_sha256": _sha256(model), "command": command, "wall_s": wall,
         "sim_s": float(sum(r.t_s[-1] - r.t_s[0] for r in records if r.t_s.size)),
         "runs": [{"name": r.spec.name, "seed": r.spec.seed, "feedback": r.spec.feedback, "wall_s": r.wall_s,
                   "start_ticks": r.start_ticks, **r.extra} for r in records],
@@ -738,11 +780,18 @@ def run_experiment(name: str, out: Path, cfg: ExperimentConfig, *, seed: int, mo
         "paper": PAPER[name], "figures": figures})
     (out / "metrics.json").write_text(json.dumps(_finite(metrics), indent=2))
     head = [f"# Experiment: {name}", "",
-            f"Command: `{command}`  ", f"Seed: {seed}; backend: {metrics['backend']}; model: `{model}`  ",
+            f"Command: `{command}`  ",
+            f"Seed: {seed}; backend: {metrics['backend']}; model: `{model}` (sha256 {metrics['model_sha256'][:16]})  ",
             f"Wall time {wall:.0f} s for {metrics['sim_s']:.0f} s simulated ({platform.node()}, "
             f"{platform.processor() or platform.machine()}).", ""]
     (out / "report.md").write_text("\n".join(head + REPORTS[name](metrics, cfg)) + "\n")
     return metrics
+
+
+def _sha256(path: str) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def default_model() -> str | None:
@@ -763,6 +812,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--config", type=Path, help="TOML with [experiment], [force_estimation], [force_control], [wear]")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a setting, e.g. wear.trial_s=5")
+    p.add_argument("--replay", type=Path, metavar="METRICS_JSON",
+                   help="with --in-process: start each job at the tick a stack run recorded (its metrics.json)")
+    p.add_argument("--log-dir", type=Path, help="the services' logs (default: a new temporary directory)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     try:
@@ -773,24 +825,72 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not Path(model).is_file():
             raise ConfigError(f"--model {model}: no such file")
         model = str(Path(model).resolve())
+        replay = None
+        if a.replay is not None:
+            if not a.in_process:
+                raise ConfigError("--replay needs --in-process (it replays a stack run in this process)")
+            try:
+                replay = {r["name"]: r["start_ticks"] for r in json.loads(a.replay.read_text())["runs"]}
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                raise ConfigError(f"--replay {a.replay}: not an experiment's metrics.json ({exc})") from None
     except ConfigError as exc:
         print(f"afrg experiment: {exc}", file=sys.stderr)
         return 2
+    from .up import stop_children_on_sigterm
+
+    stop_children_on_sigterm()  # a killed experiment still stops its stack's processes by PID
     command = "afrg experiment " + " ".join(argv)
     names = EXPERIMENTS if a.name == "all" else (a.name,)
+    # logs stay out of the results directory (which is meant to be committed)
+    log_root = a.log_dir or Path(tempfile.mkdtemp(prefix="afrg-experiment-logs-"))
     summary = {}
     for name in names:
         out = a.out / name if a.name == "all" else a.out
         try:
             m = run_experiment(name, out, cfg, seed=a.seed, model=model, in_process=a.in_process,
-                               progress=not a.no_progress, command=command)
+                               progress=not a.no_progress, command=command, start_ticks=replay,
+                               log_dir=log_root / name)
         except (RuntimeError, ConfigError) as exc:
-            print(f"afrg experiment {name}: {exc}", file=sys.stderr)
+            print(f"afrg experiment {name}: {exc}\n(service logs in {log_root / name})", file=sys.stderr)
             return 1
         summary[name] = m
         print(f"afrg experiment {name}: wrote {out}/metrics.json, report.md and {len(m['figures'])} figures "
               f"in {m['wall_s']:.0f} s")
+    if a.name == "all":
+        walls = ", ".join(f"{n} {summary[n]['wall_s']:.0f} s" for n in EXPERIMENTS)
+        text = ["# Results: the paper beside this project", "",
+                f"`{command}` (seed {a.seed}, model `{model}`); wall time: {walls}.", "",
+                *results_table(summary), "", "Details, figures and the reasons for each shortfall: "
+                + ", ".join(f"[{n}]({n}/report.md)" for n in EXPERIMENTS) + "."]
+        (a.out / "README.md").write_text("\n".join(text) + "\n")
+        print(f"afrg experiment: wrote {a.out / 'README.md'}")
     return 0
+
+
+def results_table(summary: dict[str, dict]) -> list[str]:
+    """Markdown: the paper's headline figures beside ours, with the command of each."""
+    rows = ["| experiment | figure | paper | this project | command |", "|---|---|---|---|---|"]
+    fe, fc, we = (summary.get(n) for n in EXPERIMENTS)
+    if fe:
+        cmd = f"`{fe['command']}`"
+        rows += [f"| force estimation | RMSE PSDRegNet (N) | 0.23 | {_fmt(fe['rmse_n'])} | {cmd} |",
+                 f"| force estimation | RMSE baseline (N) | worse | {_fmt(fe['baseline_rmse_n'])} | |",
+                 f"| force estimation | pairs | 13813 | {fe['n_pairs']} | |"]
+    if fc:
+        cmd = f"`{fc['command']}`"
+        for target, rows_t in fc["per_target"].items():
+            for fb, r in rows_t.items():
+                paper = "0.05 / 0.07" if (target == "3" and fb == "acoustic") else "—"
+                rows.append(f"| force control {target} N, {fb} | SSE / std (N) | {paper} | "
+                            f"{_fmt(r.get('steady_state_error_n'))} / {_fmt(r.get('force_std_n'))} | {cmd} |")
+                cmd = ""
+    if we:
+        cmd = f"`{we['command']}`"
+        rows += [f"| wear | d_max - d_min F/T (mm) | 0.38 | {_fmt(we.get('ft_depth_spread_mm'))} | {cmd} |",
+                 f"| wear | d_max - d_min AFRG (mm) | 0.09 | {_fmt(we.get('afrg_depth_spread_mm'))} | |",
+                 f"| wear | ratio | ~4 | {_fmt(we.get('spread_ratio'), 1)} | |",
+                 f"| wear | true F_n drift under AFRG (N) | rises | {_fmt(we.get('afrg_true_force_drift_n'))} | |"]
+    return rows
 
 
 def _run(argv: list[str]) -> int:
