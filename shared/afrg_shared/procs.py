@@ -7,6 +7,7 @@ never by name.
 from __future__ import annotations
 
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -16,11 +17,31 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 
+def _ephemeral_range() -> tuple[int, int]:
+    try:
+        lo, hi = map(int, Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+        return lo, hi
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
 def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that was free a moment ago on ``host``."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
+    """A TCP port that was free a moment ago on ``host``, outside the ephemeral range.
+
+    A port the kernel could also hand out as a *source* port is unsafe for a server that starts
+    after its clients: a client retrying a connect to it on loopback can connect to itself
+    (TCP simultaneous open) and so occupy the port before the server binds it.
+    """
+    lo, hi = _ephemeral_range()
+    candidates = [p for p in range(10000, 32768) if not lo <= p <= hi] or list(range(1024, lo))
+    for port in random.sample(candidates, min(200, len(candidates))):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError(f"no free TCP port on {host} outside the ephemeral range {lo}-{hi}")
 
 
 def loopback_endpoint(port: int | None = None) -> str:
