@@ -21,8 +21,8 @@ x-build: &build
 
 services:
   router:
-    image: afrg-shared
-    build: {<<: *build, dockerfile: shared/Dockerfile}
+    image: afrg-controller
+    build: {<<: *build, dockerfile: services/controller/Dockerfile}
     init: true
     command: ["router", "--listen", "${AFRG_ROUTER_LISTEN:-tcp/0.0.0.0:7447}"]
     environment:
@@ -48,7 +48,7 @@ services:
 
   controller:
     <<: *afrg
-    image: afrg-shared              # built once, by the router service
+    image: afrg-controller              # built once, by the router service
     command: ["controller", "--set", "controller.feedback=\"${AFRG_FEEDBACK:-acoustic}\""]
 
   telemetry:
@@ -60,6 +60,6 @@ services:
 
   job:
     <<: *afrg
-    image: afrg-shared
+    image: afrg-controller
     depends_on: [router, robot_sim, audio, estimator, controller]
     command: ["grind", "line", "--force", "${AFRG_TARGET_FORCE_N:-3.0}", "--wait-ready", "300", "--timeout", "900"]

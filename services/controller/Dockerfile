@@ -1,4 +1,5 @@
-# AFRG controller service. Build from the repository root:
+# AFRG controller service; also the image of the Zenoh router and the job runner (`afrg router`,
+# `afrg grind`), which need nothing more. Build from the repository root:
 #   docker build -f services/controller/Dockerfile -t afrg-controller .
 ARG BASE_IMAGE=python:3.11-slim
 FROM ${BASE_IMAGE}

@@ -61,7 +61,7 @@ def test_compose_stack_runs_in_docker_and_the_job_succeeds(tmp_path):
     assert "ci-stack: OK" in run.stderr, tail
     if mode:
         assert "router container answers" in run.stderr, tail
-        for image in ("afrg-shared", "afrg-robot-sim", "afrg-audio", "afrg-estimator", "afrg-telemetry"):
+        for image in ("afrg-controller", "afrg-robot-sim", "afrg-audio", "afrg-estimator", "afrg-telemetry"):
             assert f"{image}: afrg --help lists" in run.stderr, (image, tail)
     else:
         assert "---- job output ----" in run.stdout, tail
