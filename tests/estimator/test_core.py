@@ -75,3 +75,20 @@ def test_offline_batches_give_what_streaming_gives_including_gaps(random_model_f
     assert valid.tolist() == [o.valid for o in outs]
     assert valid.sum() == (150 - 39) - 40 - 20  # refilled after each gap
     np.testing.assert_allclose(force[valid], [o.force_n for o in outs if o.valid], rtol=1e-5, atol=1e-5)
+
+
+def test_fused_inference_net_matches_the_training_module_on_the_shipped_model():
+    """The shipped model has trained BatchNorm statistics, so folding them is really exercised."""
+    from afrg_estimator.modelfile import default_model_path
+
+    bundle = load_model(default_model_path())
+    frames = _frames(80, seed=7)
+    eager_est = PsdRegNetEstimator(bundle, warmup_runs=0, fused=False)
+    eager = [eager_est.step(f) for f in frames]
+    fused_est = PsdRegNetEstimator(bundle, warmup_runs=0)
+    fused = [fused_est.step(f) for f in frames]
+    assert [o.valid for o in fused] == [o.valid for o in eager]
+    got = np.array([o.force_n for o in fused if o.valid])
+    want = np.array([o.force_n for o in eager if o.valid])
+    assert got.size == 41 and np.ptp(want) > 0.0
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)

@@ -3,12 +3,13 @@
 Once, end to end, as a person would see it: the real ``rerun --serve-web`` binary, the bridge's
 :class:`~afrg_telemetry.bridge.TelemetryLogger` (blueprint, robot model, force scalars) streaming
 to its gRPC port, and headless Chromium opening the viewer page. The screenshot is checked for
-the two force series drawn in colours picked for the test, and saved as
+the two force series drawn in colours picked for the test, the arm and the workpiece, and saved as
 ``<tmp_path>/web_viewer.png``.
 
 Headless Chromium renders the viewer with ``--disable-gpu``: WebGPU/WebGL then run on the
 software rasteriser (the viewer shows a "Software rasterizer" badge). The page is driven over
 the DevTools protocol, because ``--screenshot`` fires before the viewer's wasm has started.
+The 3D view is checked for the UR5's meshes (posed by ``RobotState``) and the workpiece bar.
 """
 
 from __future__ import annotations
@@ -33,9 +34,10 @@ from websockets.sync.client import connect  # ships with mujoco (robot_sim's dep
 
 from afrg_shared.examples import example_messages
 from afrg_shared.keys import CellKeys
-from afrg_shared.messages import ForceEstimate, ProcessTruth, Wrench
+from afrg_shared.cell import HOME_Q_RAD
+from afrg_shared.messages import ForceEstimate, ProcessTruth, RobotState, Wrench
 from afrg_shared.procs import ManagedProcess, free_port, wait_for
-from afrg_telemetry.bridge import TelemetryLogger
+from afrg_telemetry.bridge import SCENE_BACKGROUND_RGB, WORKPIECE_RGB, TelemetryLogger
 from afrg_telemetry.service import rerun_binary
 
 CHROMIUM = "/usr/bin/chromium"
@@ -99,8 +101,11 @@ def stream_cell_recording(grpc_port: int, tmp_path: Path, ticks: int = 300) -> N
             templates[Wrench], t=t, tick=tick, normal_force_n=3.0 + 0.6 * math.cos(t * 4.0)))
         logger.log(KEYS.process_truth, dataclasses.replace(
             templates[ProcessTruth], t=t, tick=tick, tool_speed_rad_s=2900.0 + 100.0 * math.sin(t)))
+        if tick % 10 == 0:  # the arm at home, shoulder sweeping a little
+            q = np.array(HOME_Q_RAD) + np.array([0.2 * math.sin(t), 0, 0, 0, 0, 0])
+            logger.log(KEYS.robot_state, dataclasses.replace(templates[RobotState], t=t, tick=tick, q_rad=q))
     rec.flush()
-    assert logger.logged == 3 * ticks
+    assert logger.logged == 3 * ticks + ticks // 10
 
 
 class DevTools:
@@ -136,7 +141,7 @@ def pixels_near(image: Image.Image, rgb: tuple[int, int, int], tolerance: int = 
     return int(np.all(np.abs(pixels - np.array(rgb)) <= tolerance, axis=-1).sum())
 
 
-def test_web_viewer_draws_the_streamed_force_series_in_headless_chromium(chromium, web_viewer, tmp_path):
+def test_web_viewer_draws_the_force_series_the_ur5_and_the_workpiece_in_headless_chromium(chromium, web_viewer, tmp_path):
     grpc_port, http_port = web_viewer
     stream_cell_recording(grpc_port, tmp_path)  # the server buffers it for the viewer that joins
 
@@ -159,25 +164,44 @@ def test_web_viewer_draws_the_streamed_force_series_in_headless_chromium(chromiu
 
     colours = len(shot.convert("RGB").getcolors(1 << 20) or [])
     assert colours > 500, f"screenshot looks blank ({colours} colours): {tmp_path / 'web_viewer.png'}"
-    assert min(counts) >= 1000, (
+    assert min(counts[:2]) >= 1000, (
         f"force series not drawn (estimate {counts[0]} px, measured {counts[1]} px): {tmp_path / 'web_viewer.png'}")
+    assert counts[2] >= 20 and counts[3] >= 500, (
+        f"3D view: workpiece {counts[2]} px, UR5 {counts[3]} px: {tmp_path / 'web_viewer.png'}")
 
 
-def look_at_the_viewer(devtools: DevTools, grpc_port: int, http_port: int) -> tuple[Image.Image, tuple[int, int]]:
-    """Open the viewer page; return its screenshot and the pixels of each force series."""
+def scene_pixels(image: Image.Image) -> tuple[int, int]:
+    """In the 3D view (found by its background colour): pixels of the workpiece and of the arm.
+
+    The URDF's meshes are light grey to white under the viewer's lighting, and nothing else in
+    that view is that bright.
+    """
+    pixels = np.asarray(image.convert("RGB"), dtype=np.int16)
+    background = np.all(np.abs(pixels - np.array(SCENE_BACKGROUND_RGB)) <= 12, axis=-1)
+    if background.sum() < 10_000:
+        return 0, 0
+    rows, cols = np.flatnonzero(background.any(axis=1)), np.flatnonzero(background.any(axis=0))
+    view = image.crop((cols[0], rows[0], cols[-1] + 1, rows[-1] + 1))
+    arm = int(np.all(np.asarray(view.convert("RGB")) >= 190, axis=-1).sum())
+    return pixels_near(view, WORKPIECE_RGB, tolerance=50), arm
+
+
+def look_at_the_viewer(devtools: DevTools, grpc_port: int, http_port: int) -> tuple[Image.Image, tuple[int, ...]]:
+    """Open the viewer page; return its screenshot and the pixels of each force series, of the
+    workpiece and of the arm."""
     devtools.call("Page.enable")
     proxy = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
     devtools.call("Page.navigate", url=f"http://127.0.0.1:{http_port}/?url={proxy}")
 
     # The wasm viewer takes 10-30 s to start on the software rasteriser: poll until both
-    # series are drawn (each a 3-px line across the plot), or give up after two minutes.
-    shot, counts = None, (0, 0)
+    # series and the scene are drawn, or give up after two minutes.
+    shot, counts = None, (0, 0, 0, 0)
     deadline = time.monotonic() + 120.0
     while time.monotonic() < deadline:
         time.sleep(2.0)
         shot = Image.open(io.BytesIO(devtools.screenshot()))
-        counts = (pixels_near(shot, ESTIMATE_RGB), pixels_near(shot, MEASURED_RGB))
-        if min(counts) >= 1000:
+        counts = (pixels_near(shot, ESTIMATE_RGB), pixels_near(shot, MEASURED_RGB), *scene_pixels(shot))
+        if min(counts[:2]) >= 1000 and counts[2] >= 20 and counts[3] >= 500:
             break
     assert shot is not None
     return shot, counts

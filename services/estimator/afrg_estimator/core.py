@@ -15,6 +15,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from .model import FusedPSDRegNet
 from .modelfile import ModelBundle
 
 
@@ -54,17 +55,21 @@ class PsdRegNetEstimator:
     warmup_runs:
         Forward passes on a dummy stack at construction, so the first real frame does not pay
         for lazy allocations and kernel selection.
+    fused:
+        Run frames through :class:`~afrg_estimator.model.FusedPSDRegNet` (default; same
+        function, ~25 % faster at batch 1) instead of the training module.
     """
 
     name = "psdregnet"
 
-    def __init__(self, bundle: ModelBundle, warmup_runs: int = 20) -> None:
+    def __init__(self, bundle: ModelBundle, warmup_runs: int = 20, fused: bool = True) -> None:
         self.bundle = bundle
         self.net = bundle.net.eval()
         for p in self.net.parameters():
             p.requires_grad_(False)
         self.n_bins = bundle.n_bins
         self.stack_len = bundle.stack_len
+        self._forward = FusedPSDRegNet(self.net) if fused else self.net
         self._mean = float(bundle.label_mean_n)
         self._std = float(bundle.label_std_n)
         # (1, 1, F, n) tensor sharing memory with the numpy stack: no copy per frame
@@ -77,7 +82,7 @@ class PsdRegNetEstimator:
     def warmup(self, runs: int) -> None:
         with torch.inference_mode():
             for _ in range(max(0, runs)):
-                self.net(self._input)
+                self._forward(self._input)
 
     def reset(self) -> None:
         self._filled = 0
@@ -107,7 +112,7 @@ class PsdRegNetEstimator:
         if self._filled < self.stack_len:
             return Estimate(0.0, False)
         with torch.inference_mode():
-            z = float(self.net(self._input)[0])
+            z = float(self._forward(self._input)[0])
         return Estimate(z * self._std + self._mean, True)
 
     def run_offline(self, frames: np.ndarray, gap: np.ndarray | None = None,
@@ -133,7 +138,7 @@ class PsdRegNetEstimator:
             for i in range(0, ends.size, batch):
                 sel = ends[i : i + batch]
                 x = frames[sel[:, None] + window[None, :]].transpose(0, 2, 1)  # (B, F, n), oldest first
-                z = self.net(torch.from_numpy(np.ascontiguousarray(x)).unsqueeze(1)).reshape(-1)
+                z = self._forward(torch.from_numpy(np.ascontiguousarray(x)).unsqueeze(1)).reshape(-1)
                 force[sel] = z.double().numpy() * self._std + self._mean
         self.reset()
         return force, valid

@@ -18,8 +18,12 @@ Layer table of the paper (input ``1 x 35 x 40``)::
 
 from __future__ import annotations
 
+import copy
+
 import torch
+import torch.nn.functional as F
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 #: Frequency bins and stacked frames of the paper's input.
 N_BINS = 35
@@ -89,6 +93,41 @@ class PSDRegNet(nn.Module):
             raise ValueError(f"PSDRegNet expects (B, {self.n_bins}, {self.stack_len}) or "
                              f"(B, 1, {self.n_bins}, {self.stack_len}), got {tuple(x.shape)}")
         return self.head(self.features(self.mask(x))).squeeze(1)
+
+
+class FusedPSDRegNet(nn.Module):
+    """A trained :class:`PSDRegNet` rearranged for per-frame inference (same function).
+
+    BatchNorm's running statistics are folded into the convolutions
+    (``torch.nn.utils.fusion.fuse_conv_bn_eval``), the weights are channels-last (oneDNN's
+    faster direct convolution on this CPU) and the forward pass is a flat sequence of
+    functional calls with no module dispatch; dropout is the identity at inference. About
+    25 % less time per frame at batch 1 than the eager module (docs/estimator.md). Inference
+    only: it holds no gradients and has no training mode.
+    """
+
+    def __init__(self, net: PSDRegNet) -> None:
+        super().__init__()
+        net = copy.deepcopy(net).eval()
+        f, head = net.features, net.head
+        conv1, conv2 = fuse_conv_bn_eval(f[0], f[1]), fuse_conv_bn_eval(f[3], f[4])
+        self.n_bins, self.stack_len = net.n_bins, net.stack_len
+        for name, tensor in (("mask", net.mask.weight), ("w1", conv1.weight), ("b1", conv1.bias),
+                             ("w2", conv2.weight), ("b2", conv2.bias), ("fc1_w", head[0].weight),
+                             ("fc1_b", head[0].bias), ("fc2_w", head[3].weight), ("fc2_b", head[3].bias)):
+            t = tensor.detach().clone()
+            if t.dim() == 4:
+                t = t.contiguous(memory_format=torch.channels_last)
+            self.register_buffer(name, t)
+        self.eval()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, 1, n_bins, stack_len)`` -> ``(B,)`` z-scored force predictions."""
+        y = F.relu(F.conv2d(x * self.mask, self.w1, self.b1, padding=1))
+        y = F.relu(F.conv2d(y, self.w2, self.b2, padding=1))
+        y = F.adaptive_avg_pool2d(y, (4, 4)).flatten(1)
+        y = F.relu(F.linear(y, self.fc1_w, self.fc1_b))
+        return F.linear(y, self.fc2_w, self.fc2_b).squeeze(1)
 
 
 def layer_output_shapes(net: PSDRegNet) -> list[tuple[str, tuple[int, ...]]]:

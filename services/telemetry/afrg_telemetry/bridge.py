@@ -5,7 +5,8 @@ Entity layout (what the blueprint arranges):
 - ``force/target``, ``force/estimate``, ``force/measured``, ``force/true`` — normal force, N
 - ``tool/rotation_hz`` — tool rotation frequency; ``process/mu``, ``process/sharpness``
 - ``psd/spectrogram`` — rolling image of the last PSD frames (frequency x time)
-- ``robot`` — the UR5 from its URDF, joints driven by ``RobotState``; ``robot/tcp`` trail
+- ``robot`` — the UR5 from its URDF, joints driven by ``RobotState``; ``robot/tcp`` trail;
+  ``workpiece/bar`` — the clamped bar (both in the URDF's ``world`` frame)
 - ``depth/profile`` — depth along the edge (mm), throttled
 - ``job/status`` (text log), ``health/<service>`` (text log), ``health/<service>/<key>/<counter>``
 """
@@ -20,8 +21,19 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from afrg_shared.cell import CellGeometry
 from afrg_shared.messages import (AudioChunk, ForceEstimate, JobStatus, JointCommand, Message, ProcessTruth,
                                   PsdFrame, RobotState, Wrench)
+
+
+#: The URDF's root link, and the world frame of the cell (afrg_shared.cell).
+WORLD_FRAME = "world"
+SCENE_BACKGROUND_RGB = (40, 44, 52)
+WORKPIECE_RGB = (230, 140, 20)
+_GEOMETRY = CellGeometry()
+#: Camera of the 3D view: from the front right, looking between the arm's base and the edge.
+EYE_TARGET_M = (0.25, 0.10, 0.20)
+EYE_POSITION_M = (1.05, -0.75, 0.65)
 
 
 def blueprint() -> rrb.Blueprint:
@@ -34,7 +46,13 @@ def blueprint() -> rrb.Blueprint:
             ),
             rrb.Horizontal(
                 # tf_static holds the URDF's fixed frames: without it the links cannot be placed
-                rrb.Spatial3DView(origin="/", contents=["/robot/**", "/tf_static/**", "/workpiece/**"], name="UR5"),
+                rrb.Spatial3DView(
+                    origin="/", contents=["/robot/**", "/tf_static/**", "/workpiece/**"], name="UR5",
+                    background=rrb.Background(color=SCENE_BACKGROUND_RGB),  # the URDF's meshes are white
+                    eye_controls=rrb.EyeControls3D(position=EYE_POSITION_M, look_target=EYE_TARGET_M,
+                                                   eye_up=(0.0, 0.0, 1.0)),
+                    overrides={"robot/ur5/collision_geometries": rrb.EntityBehavior(visible=False)},
+                ),
                 rrb.Spatial2DView(origin="psd", name="PSD spectrogram"),
                 rrb.TimeSeriesView(origin="process", name="Disc state"),
             ),
@@ -88,6 +106,15 @@ class TelemetryLogger:
             self.rec.log("health/telemetry", rr.TextLog(f"robot model unavailable: {exc}", level="WARN"),
                          static=True)
             self._joints = []
+        g = _GEOMETRY
+        bar_height_m = 0.04  # only the top edge matters; a short bar reads as "the clamped work"
+        self.rec.log("workpiece/bar", rr.Boxes3D(
+            centers=[(g.workpiece_start_x_m + g.workpiece_length_m / 2, g.workpiece_y_m,
+                      g.workpiece_top_z_m - bar_height_m / 2)],
+            half_sizes=[(g.workpiece_length_m / 2, g.workpiece_thickness_m / 2, bar_height_m / 2)],
+            colors=[WORKPIECE_RGB], fill_mode="solid"), rr.CoordinateFrame(WORLD_FRAME), static=True)
+        # the TCP trail is in world coordinates: without its frame it has no path to the view's
+        self.rec.log("robot/tcp", rr.CoordinateFrame(WORLD_FRAME), static=True)
         self.rec.send_blueprint(blueprint())
 
     # ------------------------------------------------------------------ messages
@@ -131,7 +158,8 @@ class TelemetryLogger:
                 if self._joints:
                     for joint, angle in zip(self._joints, msg.q_rad):
                         self.rec.log("robot/joints", joint.compute_transform(float(angle), clamp=False))
-                self.rec.log("robot/tcp", rr.LineStrips3D([np.stack(self._tcp_trail)], radii=0.0005))
+                self.rec.log("robot/tcp", rr.LineStrips3D([np.stack(self._tcp_trail)], radii=0.0008,
+                                                          colors=[(80, 200, 255)]))
         elif isinstance(msg, JobStatus):
             text = f"{msg.job_id}: {msg.state} {msg.progress:.0%} {msg.reason}".strip()
             self.rec.log("job/status", rr.TextLog(text, level="ERROR" if msg.state in ("failed", "refused") else "INFO"))
