@@ -7,11 +7,14 @@ grinding pass but does not define them; these are the definitions used everywher
 * steady-state window: from ``settle_s`` after the start to the end of the pass;
 * ``steady_state_error_n`` = |mean(F over the window) − F*|; ``force_std_n`` = std(F) there;
   ``rmse_n`` = sqrt(mean((F − F*)²)) there; ``mean_force_n``; ``window_s`` its length;
-* ``rise_time_s`` = time from the first sample ≥ 10 % of F* to the first ≥ 90 % of F*
-  (NaN if F never reaches 90 %);
-* ``overshoot_pct`` = 100 · max(0, max(F̃) − F*) / F* over the transient (before the window),
+* transient: from ``transient_start_s`` (default the start of the pass) to the window. Give
+  the start of the approach when contact is detected from a lagging feedback (the acoustic
+  estimate): the measured force may have risen before the controller saw contact;
+* ``rise_time_s`` = time from the first sample ≥ 10 % of F* to the first ≥ 90 % of F*, from
+  the start of the transient (NaN if F never reaches 90 %);
+* ``overshoot_pct`` = 100 · max(0, max(F̃) − F*) / F* over the transient,
   with F̃ a 5-sample moving average so that sensor noise alone does not count as overshoot;
-* ``max_force_n`` over the whole pass.
+* ``max_force_n`` over the transient and the pass.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ METRIC_NAMES = ("steady_state_error_n", "force_std_n", "rise_time_s", "overshoot
 
 def force_metrics(t_s: np.ndarray, force_n: np.ndarray, target_n: float, settle_s: float = 1.0,
                   start_s: float | None = None, end_s: float | None = None,
-                  smooth_samples: int = 5) -> dict[str, float]:
+                  smooth_samples: int = 5, transient_start_s: float | None = None) -> dict[str, float]:
     """The metrics of one pass (see the module docstring).
 
     Parameters
@@ -39,6 +42,8 @@ def force_metrics(t_s: np.ndarray, force_n: np.ndarray, target_n: float, settle_
         Transient excluded from the steady-state window, from the start of the pass.
     start_s, end_s
         The pass within the trace (default: all of it); ``t`` is measured from ``start_s``.
+    transient_start_s
+        Where the rise and the overshoot are looked for (default ``start_s``); may be earlier.
     """
     t = np.asarray(t_s, dtype=float)
     f = np.asarray(force_n, dtype=float)
@@ -48,14 +53,15 @@ def force_metrics(t_s: np.ndarray, force_n: np.ndarray, target_n: float, settle_
         raise ValueError(f"target_n must be positive, got {target_n}")
     out = {name: math.nan for name in METRIC_NAMES}
     keep = np.ones(t.shape, dtype=bool)
-    if start_s is not None:
-        keep &= t >= start_s
+    first_s = start_s if transient_start_s is None or start_s is None else min(start_s, transient_start_s)
+    if first_s is not None:
+        keep &= t >= first_s
     if end_s is not None:
         keep &= t <= end_s
     t, f = t[keep], f[keep]
     if t.size == 0:
         return out
-    t = t - (t[0] if start_s is None else start_s)
+    t = t - (t[0] if start_s is None else start_s)  # negative before the pass: the early transient
     out["max_force_n"] = float(f.max())
     window = t >= settle_s
     if window.sum() >= 2:

@@ -57,6 +57,18 @@ def test_a_pass_inside_a_longer_trace_is_measured_from_its_start():
     assert m["rise_time_s"] == pytest.approx(0.0, abs=1e-12)
 
 
+def test_a_rise_before_late_contact_detection_is_measured_from_the_transient_start():
+    """Contact seen 0.5 s late (lagging feedback): from the pass start the force is already up."""
+    t = np.arange(0, 20, 0.01)
+    f = np.clip((t - 5.0) / 0.4, 0.0, 1.0) * 3.0  # physical contact at 5 s, 3 N by 5.4 s
+    late = force_metrics(t, f, 3.0, settle_s=1.0, start_s=5.5, end_s=15.0)
+    assert late["rise_time_s"] == pytest.approx(0.0, abs=1e-12)
+    m = force_metrics(t, f, 3.0, settle_s=1.0, start_s=5.5, end_s=15.0, transient_start_s=2.0)
+    assert m["rise_time_s"] == pytest.approx(0.8 * 0.4, abs=0.011)
+    assert m["steady_state_error_n"] == late["steady_state_error_n"] == pytest.approx(0.0, abs=1e-12)
+    assert m["window_s"] == late["window_s"]
+
+
 def test_sensor_noise_alone_is_not_overshoot():
     rng = np.random.default_rng(3)
     t = np.arange(0, 5, 0.002)

@@ -32,6 +32,7 @@ from afrg_shared.messages import JobRequest, JobStatus
 from afrg_shared.metrics import force_metrics, line_residual_mm, linearity_r2, rmse
 
 from .cellrun import CellRunSpec, RunRecord, run_in_process, run_on_stack
+from .recorder import PassWindow, metrics_settle_s, pass_windows
 
 EXPERIMENTS = ("force-estimation", "force-control", "wear")
 
@@ -181,44 +182,6 @@ PLANS = {"force-estimation": plan_force_estimation, "force-control": plan_force_
 
 
 # ============================================================================ analysis helpers
-
-
-@dataclass(frozen=True)
-class PassWindow:
-    job_id: str
-    label: str
-    contact_s: float
-    grind_s: float
-    end_s: float  # start of the retract (or the job's end)
-    state: str  # the job's final state
-
-
-def metrics_settle_s() -> float:
-    """The steady-state window starts this long after contact, as in the controller's job metrics."""
-    from afrg_controller.config import ControllerSettings
-
-    return float(ControllerSettings().metrics_settle_s)
-
-
-def pass_windows(statuses: Sequence[JobStatus], job_id: str) -> list[PassWindow]:
-    """Contact -> retract of every pass of a job, from its status events."""
-    final = next((s.state for s in reversed(statuses) if s.job_id == job_id
-                  and s.state in ("done", "failed", "stopped")), "unknown")
-    out: list[PassWindow] = []
-    cur = None
-    prev = None
-    for s in statuses:
-        if s.job_id != job_id:
-            continue
-        if s.state == "contact" and prev != "contact":
-            cur = {"label": s.reason, "contact": s.t, "grind": math.nan}
-        elif s.state == "grind" and cur is not None and math.isnan(cur["grind"]):
-            cur["grind"] = s.t
-        elif s.state in ("retract", "done", "failed", "stopped") and cur is not None:
-            out.append(PassWindow(job_id, cur["label"], cur["contact"], cur["grind"], s.t, final))
-            cur = None
-        prev = s.state
-    return out
 
 
 def in_windows(t: np.ndarray, windows: Sequence[PassWindow]) -> np.ndarray:
@@ -400,7 +363,8 @@ def analyze_force_control(records: list[RunRecord], cfg: ExperimentConfig) -> di
             w = wins[0]
             have = np.isfinite(rec.measured_n)
             step = force_metrics(rec.t_s[have], rec.measured_n[have], job.target_force_n, settle_s=settle,
-                                 start_s=w.contact_s, end_s=w.end_s)
+                                 start_s=w.contact_s, end_s=w.end_s,
+                                 transient_start_s=w.approach_s if math.isfinite(w.approach_s) else None)
             row.update({k: step[k] for k in ("steady_state_error_n", "force_std_n", "rise_time_s", "overshoot_pct",
                                              "mean_force_n", "max_force_n", "window_s")})
             # the same figures with a longer settle: a slower rise (acoustic) otherwise counts in the std

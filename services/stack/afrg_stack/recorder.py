@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 import zenoh
@@ -89,22 +91,50 @@ def _series(d: dict[int, float], ticks: np.ndarray) -> np.ndarray:
     return np.array([d.get(int(k), np.nan) for k in ticks])
 
 
-def grind_window(statuses: list[JobStatus], job_id: str, t_of_tick: dict[int, float]) -> tuple[float, float]:
-    """Start and end (s) of the job's force-controlled grinding: from its first ``grind`` event
-    (contact detected) to its first ``retract`` event after that."""
-    start = end = None
+@dataclass(frozen=True)
+class PassWindow:
+    job_id: str
+    label: str
+    contact_s: float
+    grind_s: float
+    end_s: float  # start of the retract (or the job's end)
+    state: str  # the job's final state
+    approach_s: float = math.nan  # start of the approach to this pass's contact
+
+
+def metrics_settle_s() -> float:
+    """The steady-state window starts this long after contact, as in the controller's job metrics."""
+    from afrg_controller.config import ControllerSettings
+
+    return float(ControllerSettings().metrics_settle_s)
+
+
+def pass_windows(statuses: Sequence[JobStatus], job_id: str) -> list[PassWindow]:
+    """Contact -> retract of every pass of a job, from its status events."""
+    final = next((s.state for s in reversed(statuses) if s.job_id == job_id
+                  and s.state in ("done", "failed", "stopped")), "unknown")
+    out: list[PassWindow] = []
+    cur = None
+    prev = None
+    approach = math.nan
     for s in statuses:
         if s.job_id != job_id:
             continue
-        t = s.metrics.get("t_s", s.t)
-        if start is None and s.state == "grind":
-            start = t
-        elif start is not None and s.state in ("retract", "done", "failed", "stopped"):
-            end = t
-            break
-    times = sorted(t_of_tick.values())
-    return (start if start is not None else (times[0] if times else 0.0),
-            end if end is not None else (times[-1] if times else 0.0))
+        if s.state == "approach" and prev != "approach":
+            approach = s.t
+        if s.state == "contact" and prev != "contact":
+            cur = {"label": s.reason, "contact": s.t, "grind": math.nan, "approach": approach}
+        elif s.state == "grind" and cur is not None and math.isnan(cur["grind"]):
+            cur["grind"] = s.t
+        elif s.state in ("retract", "done", "failed", "stopped") and cur is not None:
+            out.append(PassWindow(job_id, cur["label"], cur["contact"], cur["grind"], s.t, final, cur["approach"]))
+            cur = None
+        prev = s.state
+    return out
+
+
+def _finite_or(value: float, default: float) -> float:
+    return value if math.isfinite(value) else default
 
 
 def summarize(trace: RunTrace, job_id: str, target_force_n: float, geometry_start_x_m: float,
@@ -115,9 +145,15 @@ def summarize(trace: RunTrace, job_id: str, target_force_n: float, geometry_star
     measured = _series(trace.measured, ticks)
     estimate = _series(trace.estimate, ticks)
     truth = _series(trace.truth_fn, ticks)
-    start, end = grind_window(trace.statuses, job_id, trace.t_of_tick)
+    windows = pass_windows(trace.statuses, job_id)
+    if windows:  # contact -> retract; the rise is looked for from the approach on
+        start, end, approach = windows[0].contact_s, windows[0].end_s, windows[0].approach_s
+    else:
+        start, end = (float(t[0]), float(t[-1])) if t.size else (0.0, 0.0)
+        approach = start
     have = ~np.isnan(measured)
-    step = force_metrics(t[have], measured[have], target_force_n, settle_s=1.5, start_s=start, end_s=end)
+    step = force_metrics(t[have], measured[have], target_force_n, settle_s=metrics_settle_s(),
+                         start_s=start, end_s=end, transient_start_s=_finite_or(approach, start))
     in_grind = (t >= start) & (t <= end)
     pairs = in_grind & ~np.isnan(measured) & ~np.isnan(estimate)
     depth_mm = np.array([])

@@ -182,7 +182,8 @@ def run(opts: UpOptions) -> dict:
             "mode": "realtime" if opts.realtime else "lockstep",
             "realtime_factor": sim_span / wall if wall > 0 else float("nan"),
             "wall_time_s": wall,
-            "missed_ticks": int(sim_stats.get("missed_ticks", 0)),
+            # lock-step: ticks whose command did not come in time; real time: late periods
+            "missed_ticks": int(sim_stats.get("lockstep_misses", 0)) + int(sim_stats.get("late_periods", 0)),
             "invalid_messages": recorder.trace.invalid,
             "router_endpoint": endpoint,
         })
