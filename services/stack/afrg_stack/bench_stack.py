@@ -22,10 +22,11 @@ from afrg_shared.bench import format_table, percentiles, report
 from afrg_shared.config import ZenohSettings
 from afrg_shared.keys import CellKeys
 from afrg_shared.messages import JobRequest
-from afrg_shared.procs import ManagedProcess, afrg_argv, free_port, wait_for
+from afrg_shared.procs import ManagedProcess, free_port
 from afrg_shared.runtime import query_stats
 from afrg_shared.session import open_session
 
+from .launch import start_router, stop_all, wait_for_services
 from .up import UpOptions, service_argv, skipped_services, stop_children_on_sigterm
 
 LOOP_SERVICES = ("robot_sim", "audio", "estimator", "controller")
@@ -33,39 +34,17 @@ LOOP_SERVICES = ("robot_sim", "audio", "estimator", "controller")
 
 def _start_stack(opts: UpOptions, logs: Path, services=LOOP_SERVICES):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    procs = [ManagedProcess("router", afrg_argv("router", "--listen", endpoint), log_dir=logs)]
+    procs = [start_router(endpoint, opts.cell, logs)]
     session = None
     try:
-        if not wait_for(lambda: "router listening" in procs[0].output(), 60.0):
-            raise RuntimeError("router did not start")
         services = [s for s in services if s not in skipped_services(opts)]
         procs += [ManagedProcess(s, service_argv(s, opts, endpoint), log_dir=logs) for s in services]
         session = open_session(ZenohSettings(connect=[endpoint]))
-        _wait_ready(session, CellKeys(opts.cell), services, procs)
+        wait_for_services(session, CellKeys(opts.cell), services, procs, 180.0)
     except BaseException:
-        if session is not None:
-            session.close()
-        for p in reversed(procs):
-            p.stop()
+        stop_all(procs, session)
         raise
     return procs, session, CellKeys(opts.cell)
-
-
-def _wait_ready(session, keys: CellKeys, services, procs) -> None:
-    def ready(name: str) -> bool:
-        stats = query_stats(session, keys, name, 0.5)
-        return stats is not None and (name != "robot_sim" or "ticks" in stats)
-
-    for s in services:
-        if not wait_for(lambda: ready(s), 180.0, 0.2):
-            proc = next(p for p in procs if p.name == s)
-            raise RuntimeError(f"{s} did not come up:\n{proc.output()[-1000:]}")
-
-
-def _stop(procs, session) -> None:
-    session.close()
-    for p in reversed(procs):
-        p.stop()
 
 
 def lockstep(seconds: float, feedback: str, logs: Path) -> dict:
@@ -105,7 +84,7 @@ def lockstep(seconds: float, feedback: str, logs: Path) -> dict:
         factor = (ticks1 - ticks0) / 100.0 / (t1 - t0)
         return {"realtime_factor": factor, "latency_us": percentiles(latency_us)}
     finally:
-        _stop(procs, session)
+        stop_all(procs, session)
 
 
 def realtime(seconds: float, rate_hz: float, logs: Path) -> dict:
@@ -120,7 +99,7 @@ def realtime(seconds: float, rate_hz: float, logs: Path) -> dict:
         return {"rate_hz": rate_hz, "seconds": seconds, "periods": periods, "late_periods": late,
                 "missed_pct": 100.0 * late / periods if periods else float("nan")}
     finally:
-        _stop(procs, session)
+        stop_all(procs, session)
 
 
 def main(argv: list[str]) -> int:

@@ -289,30 +289,20 @@ class LoopbackStack:
     def __enter__(self) -> "LoopbackStack":
         from afrg_shared.config import ZenohSettings
         from afrg_shared.keys import CellKeys
-        from afrg_shared.procs import ManagedProcess, afrg_argv, free_port, wait_for
+        from afrg_shared.procs import ManagedProcess, free_port
         from afrg_shared.session import open_session
+
+        from .launch import start_router, wait_for_services
 
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.keys = CellKeys(self.cell)
         try:
-            router = ManagedProcess("router", afrg_argv("router", "--listen", self.endpoint, "--cell", self.cell),
-                                    log_dir=self.log_dir)
-            self.procs.append(router)
-            if not wait_for(lambda: "router listening" in router.output() or not router.alive(), 60.0):
-                raise RuntimeError(f"the router did not start:\n{router.output()[-1500:]}")
+            self.procs.append(start_router(self.endpoint, self.cell, self.log_dir))
             self.session = open_session(ZenohSettings(connect=[self.endpoint]))
             for name, argv in self._argv():
                 self.procs.append(ManagedProcess(name, argv, log_dir=self.log_dir))
-            alive: set[str] = set()
-            sub = self.session.liveliness().declare_subscriber(
-                self.keys.health_all, lambda s: alive.add(str(s.key_expr).rsplit("/", 1)[-1]), history=True)
             wanted = {"robot_sim", "audio", "controller"} | ({"estimator"} if self.spec.estimators else set())
-            ok = wait_for(lambda: wanted <= alive or any(not p.alive() for p in self.procs), self.start_timeout_s, 0.1)
-            sub.undeclare()
-            if not ok or not wanted <= alive:
-                dead = [p for p in self.procs if not p.alive()]
-                detail = "\n".join(f"--- {p.name}:\n{p.output()[-1500:]}" for p in dead)
-                raise RuntimeError(f"services did not come up: missing {sorted(wanted - alive)}\n{detail}")
+            wait_for_services(self.session, self.keys, wanted, self.procs, self.start_timeout_s)
         except BaseException:
             self.close()
             raise
@@ -322,12 +312,10 @@ class LoopbackStack:
         return [p.name for p in self.procs if not p.alive()]
 
     def close(self) -> None:
-        if self.session is not None:
-            self.session.close()
-            self.session = None
-        for proc in reversed(self.procs):
-            proc.stop(timeout_s=15.0)
-        self.procs = []
+        from .launch import stop_all
+
+        stop_all(self.procs, self.session)
+        self.session, self.procs = None, []
 
     def __exit__(self, *exc) -> None:
         self.close()

@@ -27,10 +27,11 @@ from afrg_shared.cli import Command
 from afrg_shared.config import ConfigError, ZenohSettings
 from afrg_shared.keys import CellKeys
 from afrg_shared.messages import FEEDBACK_SOURCES, JobRequest
-from afrg_shared.procs import ManagedProcess, afrg_argv, free_port, wait_for
+from afrg_shared.procs import ManagedProcess, afrg_argv, free_port
 from afrg_shared.runtime import query_stats
 from afrg_shared.session import open_session
 
+from .launch import start_router, stop_all, wait_for_services
 from .recorder import StreamRecorder, plot_report, summarize
 
 SERVICES = ("robot_sim", "audio", "estimator", "controller", "telemetry")
@@ -128,26 +129,13 @@ def run(opts: UpOptions) -> dict:
     print(f"afrg up: router endpoint {endpoint}  (outside Zenoh clients can join with --connect {endpoint})")
     session = None
     try:
-        router = ManagedProcess("router", afrg_argv("router", "--listen", endpoint, "--cell", opts.cell),
-                                log_dir=logs)
-        procs.append(router)
-        if not wait_for(lambda: "router listening" in router.output() or not router.alive(), 60.0):
-            raise RuntimeError(f"the router did not start:\n{router.output()[-1500:]}")
-        if not router.alive():
-            raise RuntimeError(f"the router exited:\n{router.output()[-1500:]}")
+        procs.append(start_router(endpoint, opts.cell, logs))
         session = open_session(ZenohSettings(connect=[endpoint]))
         started = [s for s in SERVICES if s not in opts.external and s not in skipped_services(opts)]
         for name in started:
             procs.append(ManagedProcess(name, service_argv(name, opts, endpoint), log_dir=logs))
-        alive: set[str] = set()
-        token_sub = session.liveliness().declare_subscriber(
-            keys.health_all, lambda s: alive.add(str(s.key_expr).rsplit("/", 1)[-1]), history=True)
         wanted = {health_name(s) for s in SERVICES if s not in skipped_services(opts)}
-        if not wait_for(lambda: wanted <= alive or any(not p.alive() for p in procs), 180.0, 0.1) or not wanted <= alive:
-            dead = [p for p in procs if not p.alive()]
-            detail = "\n".join(f"--- {p.name} (exit {p.popen.returncode}):\n{p.output()[-1500:]}" for p in dead)
-            raise RuntimeError(f"services did not come up: missing {sorted(wanted - alive)}\n{detail}")
-        token_sub.undeclare()
+        alive = wait_for_services(session, keys, wanted, procs, 180.0)
         print(f"afrg up: services ready: {', '.join(sorted(alive))}")
 
         recorder = StreamRecorder(session, keys)
@@ -191,10 +179,7 @@ def run(opts: UpOptions) -> dict:
         plot_report(recorder.trace, summary, opts.out / "report.png")
         return summary
     finally:
-        if session is not None:
-            session.close()
-        for proc in reversed(procs):  # telemetry flushes its file on SIGTERM
-            proc.stop(timeout_s=15.0)
+        stop_all(procs, session)
 
 
 def stop_children_on_sigterm() -> None:
