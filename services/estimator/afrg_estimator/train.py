@@ -135,7 +135,9 @@ def train_psdregnet(stacks: StackSet, settings: TrainSettings = TrainSettings(),
         std = 1.0  # constant labels: nothing to scale, and no division by zero
     z = ((labels - mean) / std).astype(np.float32)
 
-    net = PSDRegNet(n_bins=stacks.n_bins, stack_len=stacks.stack_len)
+    # channels-last activations take oneDNN's faster convolution kernels: about half the time
+    # per batch on this CPU (docs/estimator.md); the weights go back to the default layout below
+    net = PSDRegNet(n_bins=stacks.n_bins, stack_len=stacks.stack_len).to(memory_format=torch.channels_last)
     optimiser = torch.optim.Adam(net.parameters(), lr=settings.learning_rate, weight_decay=settings.weight_decay)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, mode="min", factor=settings.scheduler_factor,
                                                            patience=settings.scheduler_patience)
@@ -182,7 +184,7 @@ def train_psdregnet(stacks: StackSet, settings: TrainSettings = TrainSettings(),
     finally:
         if bar is not None:
             bar.close()
-    net.eval()
+    net = net.to(memory_format=torch.contiguous_format).eval()
     return TrainResult(net, mean, std, train_idx, val_idx, history, time.perf_counter() - started)
 
 
