@@ -19,7 +19,7 @@ from afrg_shared.keys import CellKeys
 from afrg_shared.messages import JobRequest, JobStatus, MessageError
 from afrg_shared.session import open_session
 
-FINAL = ("done", "failed", "refused", "stopped")
+FINAL = frozenset({"done", "failed", "refused", "stopped"})
 
 
 class JobClientError(RuntimeError):
@@ -66,8 +66,15 @@ class JobEvents:
         except MessageError:
             pass  # not ours to crash on; the controller only publishes valid JobStatus
 
-    def wait_final(self, job_id: str, timeout_s: float, on_event=None) -> JobStatus | None:
-        """The first final status (done/failed/refused/stopped) of ``job_id``, or None."""
+    def wait_final(self, job_id: str, timeout_s: float, on_event=None,
+                   accepted: bool = False) -> JobStatus | None:
+        """The first final status (done/failed/refused/stopped) of ``job_id``, or None.
+
+        With ``accepted`` (the controller took the job) a ``refused`` event is skipped: an
+        accepted job is never refused later, so it is the answer to an earlier attempt made
+        while the stack was still starting (``request_job`` with ``ready_timeout_s``).
+        """
+        final_states = FINAL - {"refused"} if accepted else FINAL
         deadline = time.monotonic() + timeout_s
         while True:
             remaining = deadline - time.monotonic()
@@ -81,7 +88,7 @@ class JobEvents:
                 continue
             if on_event is not None:
                 on_event(event)
-            if event.state in FINAL:
+            if event.state in final_states:
                 return event
 
     def close(self) -> None:
@@ -151,7 +158,7 @@ def run_grind(settings: RuntimeSettings, args: GrindArgs) -> int:
                 print(f"  t={event.t:8.2f} s  {event.state:<8} {100 * event.progress:5.1f} %  {event.reason}")
 
         try:
-            final = events.wait_final(reply.job_id, args.timeout_s, progress)
+            final = events.wait_final(reply.job_id, args.timeout_s, progress, accepted=True)
         except KeyboardInterrupt:
             request_job(session, keys, JobRequest(seq=0, t=0.0, action="stop", job_id=reply.job_id))
             print("afrg grind: interrupted; asked the controller to stop the job", file=sys.stderr)

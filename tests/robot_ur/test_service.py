@@ -1,0 +1,129 @@
+"""``afrg robot-ur`` as a service: its configuration rules, and a silent F/T sensor in the middle of a
+job leading the real controller (a separate process over Zenoh, real time, F/T feedback) to its safe
+state. robot_ur runs in this process on its fake backend so the test holds the sensor's knobs."""
+
+from __future__ import annotations
+
+import importlib.util
+import threading
+import time
+
+import pytest
+
+from afrg_controller.grind import JobEvents, request_job
+from afrg_robot_ur.config import RobotUrConfig
+from afrg_robot_ur.model import ArmModel
+from afrg_robot_ur.service import SERVICE_NAME, build_backend, run
+from afrg_shared.cell import CellGeometry
+from afrg_shared.config import ConfigError, ZenohSettings, load_config
+from afrg_shared.keys import CellKeys
+from afrg_shared.messages import JobRequest, Wrench
+from afrg_shared.procs import afrg_argv, wait_for
+from afrg_shared.runtime import Service
+from afrg_shared.session import open_session
+
+pytestmark = pytest.mark.timeout(120)
+
+KEYS = CellKeys("cell0")
+REALTIME = 'time.mode="realtime"'
+
+
+def test_lock_step_is_refused_with_a_clear_error():
+    with pytest.raises(ConfigError, match=r"time.mode = 'lockstep'.*realtime"):
+        load_config(RobotUrConfig, overrides=['robot_ur.backend="fake"'], env={})
+    cfg = load_config(RobotUrConfig, overrides=['robot_ur.backend="fake"', REALTIME], env={})
+    assert cfg.time.mode == "realtime"
+
+
+def test_the_rtde_backend_needs_the_robot_and_sensor_addresses():
+    cfg = load_config(RobotUrConfig, overrides=[REALTIME], env={})
+    with pytest.raises(ConfigError, match="robot_ur.arm.host is required"):
+        build_backend(cfg)
+    cfg = load_config(RobotUrConfig, overrides=[REALTIME, 'robot_ur.arm.host="192.0.2.10"'], env={})
+    with pytest.raises(ConfigError, match="robot_ur.netft.host is required"):
+        build_backend(cfg)
+    with pytest.raises(ConfigError, match=r"rtde_frequency_hz = 5.0"):
+        load_config(RobotUrConfig, overrides=[REALTIME, "robot_ur.arm.rtde_frequency_hz=5.0"], env={})
+
+
+def test_without_ur_rtde_the_service_exits_with_an_install_hint(processes):
+    if importlib.util.find_spec("rtde_control") is not None:
+        pytest.skip("ur_rtde is installed here")
+    proc = processes.start("robot_ur", afrg_argv("robot-ur", "--robot-host", "192.0.2.10", "--netft-host",
+                                                 "192.0.2.11", "--set", REALTIME))
+    assert wait_for(lambda: not proc.alive(), timeout_s=60.0)
+    assert proc.popen.returncode == 1
+    assert "pip install 'afrg-robot-ur[rtde]'" in proc.output()
+
+
+class InProcessRobotUr:
+    """``run()`` of the service on a thread, its fakes at hand."""
+
+    def __init__(self, endpoint: str, *overrides: str) -> None:
+        self.config = load_config(RobotUrConfig, overrides=[
+            REALTIME, 'robot_ur.backend="fake"', f'zenoh.connect=["{endpoint}"]', *overrides], env={})
+        self.backend = build_backend(self.config)
+        self.fake = self.backend.fake
+        self.svc = Service(SERVICE_NAME, self.config, handle_signals=False)
+        self.svc.__enter__()
+        self.exit_code = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        self.exit_code = run(self.config, self.svc, self.backend)
+
+    def stats(self) -> dict:
+        return self.svc.stats()
+
+    def close(self) -> None:
+        self.svc.stop()
+        self.thread.join(timeout=10.0)
+        self.svc.__exit__(None, None, None)
+
+
+def test_a_silent_ft_sensor_makes_the_controller_retract_and_fail_the_job(endpoint, processes):
+    # lenient watchdogs for a loaded 2-core machine (see LOADED_MACHINE_SET in test_full_job.py)
+    controller = processes.start("controller", afrg_argv("controller", "--listen", endpoint, "--feedback", "ft",
+                                                         "--set", REALTIME,
+                                                         "--set", "controller.realtime_watchdog_periods=10"))
+    robot = InProcessRobotUr(endpoint, "robot_ur.arm.stale_command_periods=10")
+    session = open_session(ZenohSettings(connect=[endpoint]))
+    events = JobEvents(session, KEYS)
+    wrenches: list[tuple[float, float]] = []
+    sub = session.declare_subscriber(KEYS.force_measured, lambda s: wrenches.append(
+        (time.monotonic(), Wrench.decode(s.payload.to_bytes()).normal_force_n)))
+    try:
+        # no job id: the controller numbers its attempts, so a refusal while the stack starts up
+        # (request_job asks again) is not mistaken for this job's end
+        status = request_job(session, KEYS, JobRequest(seq=1, t=0.0, action="start", target_force_n=3.0,
+                                                       duration_s=30.0), ready_timeout_s=60.0)
+        assert status.state == "approach", (status.reason, controller.output()[-2000:])
+        job_id = status.job_id
+        assert wait_for(lambda: robot.fake.world.fn > 2.0, timeout_s=40.0), controller.output()[-2000:]
+        time.sleep(1.0)  # grinding at the target
+        silent_at = time.monotonic()
+        robot.fake.server.silent = True
+        published = robot.stats()["netft"]["published"]
+        final = events.wait_final(job_id, timeout_s=20.0)
+        assert final is not None and final.state == "failed", (final, controller.output()[-2000:])
+        assert "stale" in final.reason and "feedback" in final.reason, final.reason
+        # nothing was published while the sensor was silent (at most one period in flight)
+        assert robot.stats()["netft"]["published"] - published <= 1
+        assert [w for w in wrenches if w[0] > silent_at + 0.05] == []
+        # the tool left the work and went up to the safe height
+        model = ArmModel(CellGeometry())
+        top = CellGeometry().workpiece_top_z_m
+        tcp = model.tcp(robot.fake.arm.read()[0])[0]
+        assert robot.fake.world.penetration_m(tcp) == 0.0
+        assert tcp[2] > top + 0.015, tcp
+        assert robot.stats()["netft"]["restarts"] >= 1  # the driver kept asking the sensor to stream
+        assert robot.exit_code is None and controller.alive()
+    finally:
+        sub.undeclare()
+        events.close()
+        session.close()
+        robot.close()
+    assert robot.exit_code == 0
+    calls = robot.fake.control.names()
+    assert calls[-2:] == ["speedStop", "stopScript"]  # shutdown stops the arm and the script
