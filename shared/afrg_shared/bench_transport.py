@@ -4,11 +4,15 @@ Two processes on loopback. For every message type (at its real size) the parent 
 publishes, the echo process decodes, validates, re-encodes and publishes back, and the parent
 decodes: half the round trip is one hop of codec + session. In the same run, interleaved sample
 by sample, the same payload size goes through a raw bytes ping-pong. Target: ratio <= 1.2 at p50.
+
+Each callback here runs on cold caches (the process slept since the last message), where Python
+work costs several times what a warm ``timeit`` loop shows; that is the cost a service pays too.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import queue
 import sys
 import time
@@ -106,7 +110,8 @@ def measure(samples: int, warmup: int) -> list[dict]:
             ours, raw = percentiles(rtts["ours"]), percentiles(rtts["raw"])
             rows.append({"message": msg.KIND, "payload_bytes": size, "ours_p50_us": ours["p50"],
                          "ours_p99_us": ours["p99"], "raw_p50_us": raw["p50"], "raw_p99_us": raw["p99"],
-                         "ratio_p50": ours["p50"] / raw["p50"], "samples": ours["n"]})
+                         "ratio_p50": ours["p50"] / raw["p50"], "ratio_p99": ours["p99"] / raw["p99"],
+                         "samples": ours["n"]})
         sub.undeclare()
         return rows
     finally:
@@ -124,16 +129,25 @@ def main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     if args.echo:
         return echo(args.echo)
+    load_before = os.getloadavg()
     rows = measure(args.samples, args.warmup)
+    load_after = os.getloadavg()
     table = format_table(
-        ["message", "bytes", "ours p50 µs", "ours p99 µs", "raw p50 µs", "raw p99 µs", "ratio p50"],
+        ["message", "bytes", "ours p50 µs", "ours p99 µs", "raw p50 µs", "raw p99 µs", "ratio p50", "ratio p99"],
         [[r["message"], r["payload_bytes"], r["ours_p50_us"], r["ours_p99_us"], r["raw_p50_us"],
-          r["raw_p99_us"], r["ratio_p50"]] for r in rows])
+          r["raw_p99_us"], r["ratio_p50"], r["ratio_p99"]] for r in rows])
     worst = max(r["ratio_p50"] for r in rows)
-    table += f"\n\nworst ratio p50: {worst:.3f} (target <= 1.2)"
-    report("transport", {"one_way_latency_us": rows, "worst_ratio_p50": worst, "target_ratio_p50": 1.2},
+    table += (f"\n\nworst ratio p50: {worst:.3f} (target <= 1.2); {rows[0]['samples']} round trips per type and mode"
+              f"\nload average (1/5/15 min): {_load(load_before)} before, {_load(load_after)} after"
+              " (other processes on the machine inflate both columns, not evenly)")
+    report("transport", {"one_way_latency_us": rows, "worst_ratio_p50": worst, "target_ratio_p50": 1.2,
+                         "load_average_before": list(load_before), "load_average_after": list(load_after)},
            table, args.json)
     return 0
+
+
+def _load(avg: tuple[float, float, float]) -> str:
+    return "/".join(f"{x:.2f}" for x in avg)
 
 
 if __name__ == "__main__":
