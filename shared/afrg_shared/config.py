@@ -27,7 +27,8 @@ T = TypeVar("T")
 
 
 #: Top-level tables of a cell config file, one per program.
-SECTIONS = ("robot_sim", "robot_ur", "audio", "estimator", "controller", "telemetry", "stack", "dataset", "train")
+SECTIONS = ("robot_sim", "robot_ur", "audio", "estimator", "controller", "telemetry", "stack", "dataset", "train",
+            "record")
 
 
 class ConfigError(ValueError):

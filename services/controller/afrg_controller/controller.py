@@ -487,8 +487,13 @@ class Controller:
     def _status(self, job_id: str, state: str, t_s: float, *, reason: str = "", progress: float = 0.0,
                 metrics: dict | None = None) -> JobStatus:
         self._seq += 1
+        metrics = dict(metrics or {})
+        if self.job is not None and job_id == self.job.job_id:
+            # every event of a job names its set point: a recorder or a viewer that joins late,
+            # or never saw the request, still labels the pass (afrg dataset record, telemetry)
+            metrics.setdefault("target_force_n", float(self.job.target_force_n))
         return JobStatus(seq=self._seq, t=max(0.0, float(t_s)), job_id=job_id, state=state, reason=reason[:1024],
-                         progress=float(min(max(progress, 0.0), 1.0)), metrics=metrics or {})
+                         progress=float(min(max(progress, 0.0), 1.0)), metrics=metrics)
 
     def _progress(self, t_s: float) -> float:
         if self.job is None or self.job.total_grind_s <= 0.0:

@@ -123,8 +123,15 @@ def _run_dataset(argv: list[str]) -> int:
     info.add_argument("path")
     sub.add_parser("collect", add_help=False,
                    help="record the paper's dataset on the simulated cell (F/T control; needs afrg_stack)")
+    sub.add_parser("record", add_help=False,
+                   help="record trials from a running cell over Zenoh (audio/raw, force/measured, robot/state, "
+                        "job/events): one trial per job pass")
     if argv and argv[0] == "collect":  # its options belong to afrg_stack.collect
         return _run_collect(list(argv[1:]))
+    if argv and argv[0] == "record":  # its options belong to afrg_estimator.record
+        from .record import main as record_main
+
+        return int(record_main(list(argv[1:])))
     args = parser.parse_args(argv)
 
     from .dataset import DatasetError, import_recording, iter_trials
@@ -168,7 +175,8 @@ def _run_collect(argv: list[str]) -> int:
     return 2 if module is None else int(module.main(argv))
 
 
-DATASET_COMMAND = Command("labelled datasets: collect on the simulated cell, import a WAV + force CSV, list trials",
+DATASET_COMMAND = Command("labelled datasets: collect on the simulated cell, record a running cell, import a WAV + "
+                          "force CSV, list trials",
                           _run_dataset)
 
 # --------------------------------------------------------------------------------------------

@@ -35,6 +35,8 @@ _PARTIAL = ".h5.partial"
 _COMPRESSION = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
 _AUDIO_CHUNK = 1 << 16
 _LOG_CHUNK = 1024
+#: groups and datasets of ``/trial`` with a fixed meaning (extra logs take other names)
+_RESERVED_GROUPS = frozenset({"audio", "audio_gaps", "force", "robot", "truth"})
 
 
 class DatasetError(ValueError):
@@ -123,6 +125,7 @@ class TrialWriter:
                                                      "dq_rad_s": (6,), "tcp_pos_m": (3,),
                                                      "tcp_quat_wxyz": (4,)})
         self._truth: _Log | None = None
+        self._logs: dict[str, _Log] = {}
         self._rows = 0
         self._flush_every = flush_every_rows
         self.finished = False
@@ -177,6 +180,25 @@ class TrialWriter:
                                {"t_s": (), "tick": (), **{k: () for k in sorted(values)}})
         self._truth.append(t_s=t_s, tick=tick, **values)
 
+    def append_log(self, name: str, **values: float) -> None:
+        """One row of an extra scalar log ``/trial/<name>`` (any fields, the same set every call).
+
+        For what a recorder knows beyond the fixed logs, e.g. the arrival times of live messages.
+        Read back as :attr:`Trial.logs` ``[name]``.
+        """
+        self._check_open()
+        if name in _RESERVED_GROUPS or not name.isidentifier():
+            raise DatasetError(f"log name {name!r} must be an identifier other than {sorted(_RESERVED_GROUPS)}")
+        log = self._logs.get(name)
+        if log is None:
+            log = self._logs[name] = _Log(self._group.create_group(name), {k: () for k in sorted(values)})
+        log.append(**values)
+
+    @property
+    def audio_samples(self) -> int:
+        """Samples appended so far (zero-filled gaps included)."""
+        return self._audio_count + self._buffered_audio()
+
     def record(self, *, audio=None, wrench=None, robot_state=None, truth=None) -> None:
         """Append the messages of one tick (``afrg_shared.messages`` types; any may be None)."""
         if audio is not None and audio.samples.size:
@@ -193,6 +215,13 @@ class TrialWriter:
             self.append_truth(truth.t, truth.tick, fn_true_n=truth.fn_true_n, ft_true_n=truth.ft_true_n,
                               tool_speed_rad_s=truth.tool_speed_rad_s, mu=truth.mu,
                               sharpness=truth.sharpness, in_contact=float(truth.in_contact))
+
+    def update_metadata(self, values: Mapping[str, Any]) -> None:
+        """Merge ``values`` into the trial's metadata (e.g. what is known only at its end)."""
+        self._check_open()
+        meta = json.loads(str(self._group.attrs["metadata_json"]))
+        meta.update(values)
+        self._group.attrs["metadata_json"] = json.dumps(meta, sort_keys=True, default=str)
 
     # ---------------------------------------------------------------- finishing
 
@@ -258,6 +287,8 @@ class TrialWriter:
         self._robot.flush()
         if self._truth is not None:
             self._truth.flush()
+        for log in self._logs.values():
+            log.flush()
 
 
 def _fsync_dir(path: Path) -> None:
@@ -340,6 +371,8 @@ class Trial:
     metadata: dict = field(default_factory=dict)
     robot: dict = field(default_factory=dict)
     truth: dict = field(default_factory=dict)
+    #: extra logs (:meth:`TrialWriter.append_log`), name -> column -> array
+    logs: dict = field(default_factory=dict)
 
     @property
     def duration_s(self) -> float:
@@ -367,6 +400,8 @@ def read_trial(path: str | os.PathLike) -> Trial:
         audio = audio.astype(np.float32) * np.float32(scale) if audio.dtype != np.float32 else audio
         robot = {k: g["robot"][k][()] for k in g["robot"]} if "robot" in g else {}
         truth = {k: g["truth"][k][()] for k in g["truth"]} if "truth" in g else {}
+        logs = {name: {k: g[name][k][()] for k in g[name]} for name in g
+                if name not in _RESERVED_GROUPS and isinstance(g[name], h5py.Group)}
         return Trial(
             name=str(g.attrs["name"]), mode=str(g.attrs["mode"]),
             target_force_n=float(g.attrs["target_force_n"]), audio=audio,
@@ -374,7 +409,7 @@ def read_trial(path: str | os.PathLike) -> Trial:
             audio_start_time_s=float(g.attrs["audio_start_time_s"]),
             force_t_s=g["force"]["t_s"][()], normal_force_n=g["force"]["normal_n"][()],
             audio_gaps=g["audio_gaps"][()] if "audio_gaps" in g else np.zeros((0, 2), np.int64),
-            metadata=json.loads(str(g.attrs["metadata_json"])), robot=robot, truth=truth)
+            metadata=json.loads(str(g.attrs["metadata_json"])), robot=robot, truth=truth, logs=logs)
 
 
 def trial_files(path: str | os.PathLike) -> list[Path]:

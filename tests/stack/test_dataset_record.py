@@ -1,0 +1,431 @@
+"""`afrg dataset record`: training trials recorded from a running cell over Zenoh, one per job pass.
+
+Real processes on loopback: the router, ``afrg robot-sim`` (lock-step; its raw audio is the
+microphone), ``afrg controller`` with F/T feedback, ``afrg grind`` for the jobs and the recorder
+as its own process. Then the same command, unchanged, against ``afrg robot-ur``'s fake backend
+in real time, with and without a microphone process (``afrg audio --publish-raw`` on a WAV file).
+"""
+
+from __future__ import annotations
+
+import math
+
+import json
+import os
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from afrg_estimator.dataset import DatasetError, DatasetRecorder, iter_trials, read_trial, trial_files
+from afrg_estimator.train import stacks_from_dataset
+from afrg_shared.config import ZenohSettings
+from afrg_shared.keys import CellKeys
+from afrg_shared.messages import AudioChunk
+from afrg_shared.procs import ManagedProcess, afrg_argv, free_port, wait_for
+from afrg_shared.session import open_session
+from afrg_stack.launch import start_router, stop_all, wait_for_services
+
+pytestmark = pytest.mark.timeout(600)
+
+KEYS = CellKeys("cell0")
+RATE_HZ = 100.0
+TICK_S = 1.0 / RATE_HZ
+#: see tests/stack/conftest.py: CONTROLLER_SET (a CPU-starved tick must not trip the watchdog)
+CONTROLLER_SET = ("controller.feedback_wait_s=0.2", "controller.safe_height_m=0.01")
+REALTIME = 'time.mode="realtime"'
+#: see tests/robot_ur/test_full_job.py: watchdogs for a 2-core machine shared with other runs
+LOADED_MACHINE_SET = ("controller.realtime_watchdog_periods=10", "robot_ur.arm.stale_command_periods=10")
+
+
+def _sets(values) -> list[str]:
+    return [arg for v in values for arg in ("--set", v)]
+
+
+@dataclass
+class Cell:
+    endpoint: str
+    session: object
+    logs: Path
+    procs: list
+
+    def start(self, name: str, argv: list[str]) -> ManagedProcess:
+        proc = ManagedProcess(name, argv, log_dir=self.logs)
+        self.procs.append(proc)
+        return proc
+
+    def recorder(self, out: Path, *args: str) -> ManagedProcess:
+        """``afrg dataset record`` as its own process, returned once it listens."""
+        proc = self.start(f"record-{out.name}", afrg_argv("dataset", "record", "--out", str(out), "--connect",
+                                                           self.endpoint, "--json", *args))
+        assert wait_for(lambda: "recording cell" in proc.output() or not proc.alive(), 60.0), proc.output()
+        assert proc.alive(), proc.output()
+        time.sleep(1.0)  # its subscriptions propagate to the publishers' sessions
+        return proc
+
+    def grind(self, *args: str, timeout_s: float = 300.0) -> dict:
+        """One job through the job API (``afrg grind``); its final JobStatus."""
+        proc = self.start("grind", afrg_argv("grind", *args, "--connect", self.endpoint, "--wait-ready", "60",
+                                             "--timeout", str(timeout_s), "--json"))
+        assert wait_for(lambda: not proc.alive(), timeout_s + 30.0), proc.output()
+        out = proc.output()
+        assert proc.popen.returncode == 0, out + self.tails()
+        return json.loads(out[out.index("{"):])
+
+    def tails(self) -> str:
+        return "\n".join(f"--- {p.name}\n{p.output()[-1500:]}" for p in self.procs)
+
+
+def summary_of(proc: ManagedProcess, timeout_s: float = 120.0) -> dict:
+    """The JSON summary a recorder prints when it stops by itself."""
+    assert wait_for(lambda: not proc.alive(), timeout_s), proc.output()
+    out = proc.output()
+    assert proc.popen.returncode == 0, out
+    start = out.index("\n{\n") + 1
+    summary, _ = json.JSONDecoder().raw_decode(out[start:])
+    return summary
+
+
+@pytest.fixture(scope="module")
+def sim_cell(tmp_path_factory):
+    """Router + robot_sim (lock-step) + controller (F/T feedback); idle between tests."""
+    logs = tmp_path_factory.mktemp("record_sim") / "logs"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    procs = [start_router(endpoint, KEYS.cell, logs)]
+    session = None
+    try:
+        cell = Cell(endpoint, None, logs, procs)
+        cell.start("robot_sim", afrg_argv("robot-sim", "--connect", endpoint))
+        cell.start("controller", afrg_argv("controller", "--connect", endpoint, "--feedback", "ft",
+                                           *_sets(CONTROLLER_SET)))
+        session = cell.session = open_session(ZenohSettings(connect=[endpoint]))
+        wait_for_services(session, KEYS, {"robot_sim", "controller"}, procs, 120.0)
+        yield cell
+    finally:
+        stop_all(procs, session)
+
+
+def _check_synchronised_trial(trial, target_n: float) -> None:
+    fs = trial.audio_sample_rate_hz
+    hop = int(round(fs / RATE_HZ))
+    chunks = trial.logs["arrival_audio"]
+    force_tick = trial.logs["arrival_force"]["tick"]
+    # every chunk is one control period, consecutive, and the audio is exactly those chunks
+    assert np.all(chunks["samples"] == hop)
+    assert np.array_equal(np.diff(chunks["start_sample"]), chunks["samples"][:-1])
+    assert trial.audio.size == chunks["samples"].size * hop
+    assert trial.audio_gaps.shape == (0, 2)
+    # no wrench lost, one robot state per wrench
+    assert np.all(np.diff(force_tick) == 1)
+    assert trial.robot["tick"].size == force_tick.size
+    # in sync: AudioChunk(tick=i) holds (t_{i-1}, t_i], so the chunks of the wrenches' ticks + 1 ...
+    assert np.array_equal(chunks["tick"], force_tick + 1)
+    # ... and the audio spans the wrench log to within one tick at both ends
+    audio_end_s = trial.audio_start_time_s + trial.audio.size / fs
+    assert abs(trial.audio_start_time_s - trial.force_t_s[0]) <= 1e-9
+    assert abs(audio_end_s - trial.force_t_s[-1]) <= TICK_S + 1e-9
+    # from the air to the target and back into the air (simulator truth recorded too)
+    assert abs(trial.normal_force_n[0]) < 0.3 and abs(trial.normal_force_n[-1]) < 0.3
+    assert trial.truth["fn_true_n"].max() > 0.8 * target_n
+    in_contact = trial.truth["in_contact"] > 0.5
+    assert abs(float(np.median(trial.normal_force_n[in_contact][-100:])) - target_n) < 0.3
+
+
+def test_two_fixed_point_jobs_become_two_synchronised_trials_that_train_reads(sim_cell, tmp_path):
+    out = tmp_path / "ds"
+    rec = sim_cell.recorder(out, "--jobs", "2")
+    for key in (KEYS.force_measured, KEYS.audio_raw):  # malformed payloads: dropped and counted
+        sim_cell.session.put(key, b"\x93not a message")
+    first = sim_cell.grind("fixed-point", "--force", "2", "--duration", "2", "--points", "0.005")
+    second = sim_cell.grind("fixed-point", "--force", "3", "--duration", "2", "--points", "0.012")
+    assert first["state"] == second["state"] == "done"
+    summary = summary_of(rec)
+    assert summary["trials_written"] == 2, summary
+    assert summary["invalid"] == 2 and summary["dropped"] == 2, summary
+    assert summary["skipped_no_audio"] == summary["discarded"] == summary["missed_passes"] == 0, summary
+    assert summary["audio_gaps"] == 0 and summary["late"] == 0
+    trials = sorted(iter_trials(out), key=lambda t: t.metadata["pass_start_t_s"])
+    assert [t.metadata["job_id"] for t in trials] == [first["job_id"], second["job_id"]]
+    assert summary["audio_s"] == pytest.approx(sum(t.duration_s for t in trials))
+    for trial, target in zip(trials, (2.0, 3.0)):
+        # the set point comes from the job's events (the recorder only listens)
+        assert trial.target_force_n == target and trial.mode == "intermittent"
+        meta = trial.metadata
+        assert meta["cell"] == "cell0" and meta["source_host"] and meta["pass_label"] == "point 0"
+        assert meta["clock"] == {s: "controller" for s in ("audio", "force", "robot", "truth")}
+        assert meta["job_result"]["state"] == "done"
+        _check_synchronised_trial(trial, target)
+
+    from afrg_audio.encoder import EncoderSettings
+
+    encoder = EncoderSettings(sample_rate_hz=trials[0].audio_sample_rate_hz, window_s=0.1,
+                              control_rate_hz=RATE_HZ, f_start_hz=250.0, n_bins=35)
+    stacks = stacks_from_dataset(out, encoder, 40)
+    assert sorted(stacks.trial_names) == sorted(t.name for t in trials)
+    assert len(stacks) > 2 * 300  # each trial: > 3 s of frames with a label
+    assert 2.5 < float(stacks.labels_n.max()) < 4.0
+
+
+def test_a_recorder_killed_mid_trial_keeps_the_completed_one_and_the_reader_ignores_the_partial(sim_cell, tmp_path):
+    out = tmp_path / "ds"
+    rec = sim_cell.recorder(out)
+    grind = sim_cell.start("grind-trials", afrg_argv(
+        "grind", "trials", "--points", "0.005,0.012", "--force", "2", "--duration", "3", "--connect",
+        sim_cell.endpoint, "--wait-ready", "60", "--timeout", "300", "--json"))
+    try:
+        assert wait_for(lambda: (list(out.glob("*.h5")) and list(out.glob("*.h5.partial"))) or not rec.alive()
+                        or not grind.alive(), 300.0)
+        assert rec.alive() and grind.alive(), rec.output() + grind.output()
+        os.kill(rec.pid, signal.SIGKILL)  # the second pass is half written
+        rec.popen.wait(10)
+    finally:
+        assert wait_for(lambda: not grind.alive(), 300.0), grind.output()  # leave the cell idle
+    complete, partial = list(out.glob("*.h5")), list(out.glob("*.h5.partial"))
+    assert len(complete) == 1 and len(partial) == 1
+    kept = read_trial(complete[0])
+    assert kept.metadata["pass_index"] == 0 and kept.duration_s > 3.0
+    _check_synchronised_trial(kept, 2.0)
+    with pytest.raises(DatasetError):  # unreadable after the kill, or readable but not complete
+        read_trial(partial[0])
+    assert trial_files(out) == complete and [t.name for t in iter_trials(out)] == [kept.name]
+    DatasetRecorder(out)  # the next recording into the directory removes the partial trial
+    assert not list(out.glob("*.h5.partial")) and list(out.glob("*.h5")) == complete
+
+
+def _write_noise_wav(path: Path, fs: int, seconds: float) -> None:
+    import soundfile as sf
+
+    rng = np.random.default_rng(3)
+    t = np.arange(int(fs * seconds)) / fs
+    x = 0.05 * rng.standard_normal(t.size) + 0.2 * np.sin(2 * np.pi * 420.0 * t)
+    sf.write(str(path), x.astype(np.float32), fs, subtype="PCM_16")
+
+
+def test_the_same_command_records_robot_ur_and_skips_a_pass_without_a_microphone(tmp_path):
+    logs = tmp_path / "logs"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    procs = [start_router(endpoint, KEYS.cell, logs)]
+    session = None
+    try:
+        cell = Cell(endpoint, None, logs, procs)
+        cell.start("robot_ur", afrg_argv("robot-ur", "--connect", endpoint, "--backend", "fake",
+                                         "--set", REALTIME, "--set", LOADED_MACHINE_SET[1]))
+        cell.start("controller", afrg_argv("controller", "--connect", endpoint, "--feedback", "ft",
+                                           "--set", REALTIME, "--set", LOADED_MACHINE_SET[0]))
+        session = cell.session = open_session(ZenohSettings(connect=[endpoint]))
+        wait_for_services(session, KEYS, {"robot_ur", "controller"}, procs, 120.0)
+        out = tmp_path / "ds"
+        rec = cell.recorder(out, "--jobs", "2")
+
+        # no microphone on the cell yet: the pass is skipped, with the reason
+        assert cell.grind("fixed-point", "--force", "3", "--duration", "2")["state"] == "done"
+
+        # the lab's microphone host: `afrg audio --publish-raw` (here a WAV file instead of a sound card)
+        fs = 16000
+        wav = tmp_path / "mic.wav"
+        _write_noise_wav(wav, fs, 5.0)
+        chunks: list[AudioChunk] = []
+        sub = session.declare_subscriber(KEYS.audio_raw, lambda s: chunks.append(AudioChunk.decode(s.payload.to_bytes())))
+        cell.start("audio", afrg_argv("audio", "--connect", endpoint, "--source", f"file:{wav}", "--publish-raw",
+                                      "--set", REALTIME, "--set", f"audio.sample_rate_hz={fs}",
+                                      "--set", "audio.replay_loop=true"))
+        assert wait_for(lambda: len(chunks) > 20, 60.0), cell.tails()
+        sub.undeclare()
+        assert cell.grind("fixed-point", "--force", "3", "--duration", "2")["state"] == "done"
+        summary = summary_of(rec)
+    finally:
+        stop_all(procs, session)
+    assert summary["trials_written"] == 1 and summary["skipped_no_audio"] == 1, summary
+    assert "no audio arrived on audio/raw during the pass, not written" in rec.output()
+    (trial,) = iter_trials(out)
+    assert trial.target_force_n == 3.0 and trial.audio_sample_rate_hz == fs
+    meta = trial.metadata
+    assert meta["audio_source"] == "file" and meta["job_result"]["state"] == "done"
+    # real time on one host: every stream on the monotonic clock, as the controller's events
+    assert meta["clock"] == {s: "controller" for s in ("audio", "force", "robot", "truth")}
+    assert not trial.truth  # a real cell has no simulator truth
+    # the audio is every chunk that arrived, plus the zero-filled gaps (if the busy machine lost any)
+    chunk_log = trial.logs["arrival_audio"]
+    assert trial.audio.size == int(chunk_log["samples"].sum()) + int(trial.audio_gaps[:, 1].sum())
+    audio_end_s = trial.audio_start_time_s + trial.duration_s
+    assert abs(trial.audio_start_time_s - trial.force_t_s[0]) < 0.1
+    assert abs(audio_end_s - trial.force_t_s[-1]) < 0.1
+    # robot_ur's rates: F/T at the control rate, the arm at 125 Hz; labelled by the fake F/T sensor
+    span = trial.force_t_s[-1] - trial.force_t_s[0]
+    assert trial.force_t_s.size == pytest.approx(span * RATE_HZ, rel=0.2)
+    assert trial.robot["t_s"].size == pytest.approx(span * 125.0, rel=0.2)
+    pressing = trial.normal_force_n > 1.0
+    assert abs(float(np.median(trial.normal_force_n[pressing])) - 3.0) < 0.3
+
+
+# ============================================================================ the core, no Zenoh
+
+from afrg_estimator.record import LiveRecorder, RecordSettings  # noqa: E402
+from afrg_shared.messages import JobStatus, RobotState, Wrench  # noqa: E402
+
+SR = 16000
+HOP = SR // 100
+
+
+class Feed:
+    """Lock-step ticks and job events into a :class:`LiveRecorder`; arrival time = sim time."""
+
+    def __init__(self, tmp_path, **settings) -> None:
+        self.lines: list[str] = []
+        self.core = LiveRecorder(DatasetRecorder(tmp_path / "ds"), RecordSettings(hold_s=0.05, **settings),
+                                 metadata={"cell": "cell0"}, log=self.lines.append)
+        self.tick = 0
+        self.sample = 0
+        self.seq = 0
+        self.offset = {"audio": 0.0, "force": 0.0}
+        self.target_n: float | None = 3.0  # what the controller puts in its job events
+
+    def ticks(self, n: int, *, force_n: float = 0.0, audio: bool = True, skip_samples: int = 0) -> None:
+        for _ in range(n):
+            self.tick += 1
+            t = self.tick * TICK_S
+            self.sample += skip_samples
+            skip_samples = 0
+            if audio:
+                self.core.on_data("audio", AudioChunk(seq=self.tick, t=t - TICK_S + self.offset["audio"], tick=self.tick,
+                                                      sample_rate_hz=SR, start_sample=self.sample,
+                                                      samples=np.full(HOP, 0.01, np.float32)), t, t)
+                self.sample += HOP
+            self.core.on_data("force", Wrench(seq=self.tick, t=t + self.offset["force"], tick=self.tick,
+                                              force_n=np.array([0.0, 0.0, force_n]), torque_nm=np.zeros(3),
+                                              normal_force_n=force_n), t, t)
+            self.core.on_data("robot", RobotState(seq=self.tick, t=t, tick=self.tick, q_rad=np.zeros(6),
+                                                  dq_rad_s=np.zeros(6), tcp_pos_m=np.array([0.4, 0.2, 0.16]),
+                                                  tcp_quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0])), t, t)
+            self.core.poll(t)
+
+    def event(self, job_id: str, state: str, reason: str = "point 0") -> None:
+        self.seq += 1
+        t = self.tick * TICK_S
+        metrics = {} if self.target_n is None or state == "refused" else {"target_force_n": self.target_n}
+        self.core.on_status(JobStatus(seq=self.seq, t=t, job_id=job_id, state=state, reason=reason,
+                                      metrics=metrics), t)
+
+    def request(self, job_id: str = "", target_n: float | None = 3.0, job: str = "fixed-point") -> None:
+        """The next job's set point, as its events will carry it (None: events without one)."""
+        self.target_n = target_n
+
+    def grind_pass(self, job_id: str, label: str = "point 0", **kw) -> None:
+        self.event(job_id, "approach", label)
+        self.ticks(20, **kw)
+        self.event(job_id, "contact", label)
+        self.ticks(50, force_n=2.0, **kw)
+        self.event(job_id, "retract", label)
+        self.ticks(20, **kw)
+
+
+def test_an_audio_gap_is_zero_filled_and_listed_and_a_restarted_audio_source_discards_its_pass(tmp_path):
+    feed = Feed(tmp_path)
+    feed.request("g")
+    feed.event("g", "approach")
+    feed.ticks(30)
+    feed.ticks(30, skip_samples=3 * HOP)  # three chunks lost on the way
+    feed.event("g", "done", "1 pass(es) completed")
+    feed.request("r")
+    feed.event("r", "approach")
+    feed.ticks(10)
+    feed.sample = 0  # the microphone service restarted: its sample index starts again
+    feed.ticks(10)
+    feed.event("r", "done")
+    feed.ticks(10)
+    feed.core.close(feed.tick * TICK_S)
+    c = feed.core.counters
+    assert c.trials_written == 1 and c.discarded == 1 and c.audio_gaps == 1 and c.audio_gap_samples == 3 * HOP
+    assert any("start_sample went back" in line for line in feed.lines)
+    (trial,) = iter_trials(tmp_path / "ds")
+    assert trial.audio_gaps.tolist() == [[30 * HOP, 3 * HOP]]
+    assert trial.audio.size == (60 + 3) * HOP and not trial.audio[30 * HOP:33 * HOP].any()
+
+
+def test_a_trials_job_gives_a_trial_per_pass_and_the_pass_a_job_fails_in_is_discarded(tmp_path):
+    feed = Feed(tmp_path)
+    feed.request("", target_n=2.5, job="trials")  # the controller names the job
+    feed.ticks(5)
+    feed.grind_pass("job-7", "trial 0.0")
+    feed.grind_pass("job-7", "trial 0.1")
+    feed.event("job-7", "approach", "trial 0.2")
+    feed.ticks(20)
+    feed.event("job-7", "retract", "feedback is stale")  # a safety retract: the job fails
+    feed.ticks(10)
+    feed.event("job-7", "failed", "feedback is stale")
+    feed.ticks(10)
+    feed.core.close(feed.tick * TICK_S)
+    c = feed.core.counters
+    assert (c.trials_written, c.discarded, c.jobs_ended) == (2, 1, 1)
+    trials = sorted(iter_trials(tmp_path / "ds"), key=lambda t: t.metadata["pass_index"])
+    assert [t.metadata["pass_label"] for t in trials] == ["trial 0.0", "trial 0.1"]
+    assert all(t.target_force_n == 2.5 for t in trials)
+    # consecutive passes split at the second pass's approach event: no tick in both, none lost
+    ends = [(int(t.logs["arrival_force"]["tick"][0]), int(t.logs["arrival_force"]["tick"][-1])) for t in trials]
+    assert ends[1][0] == ends[0][1] + 1
+    assert any("discarded (the job failed: feedback is stale)" in line for line in feed.lines)
+
+
+def test_the_set_point_comes_from_the_job_events_and_a_pass_without_one_is_labelled_nan(tmp_path):
+    feed = Feed(tmp_path)
+    feed.event("job-1", "refused", "no current robot state")  # a first attempt while the cell starts
+    feed.request("", target_n=4.0)
+    feed.grind_pass("job-2")
+    feed.event("job-2", "done")
+    feed.request("", target_n=None)  # a controller that does not name its set point
+    feed.grind_pass("job-3")
+    feed.event("job-3", "done")
+    feed.ticks(10)
+    feed.core.close(feed.tick * TICK_S)
+    first, second = sorted(iter_trials(tmp_path / "ds"), key=lambda t: t.metadata["pass_start_t_s"])
+    assert first.target_force_n == 4.0 and first.metadata["job_id"] == "job-2"
+    assert math.isnan(second.target_force_n)
+    assert any("carry no target_force_n" in line for line in feed.lines)
+
+
+def test_a_stream_on_another_hosts_clock_is_cut_by_arrival_and_kept_with_its_own_times(tmp_path):
+    feed = Feed(tmp_path, clock_tolerance_s=1.0)
+    feed.offset["audio"] = 5000.0  # the microphone host's monotonic clock
+    feed.ticks(10)
+    feed.request("x")
+    feed.grind_pass("x")
+    feed.event("x", "done")
+    feed.ticks(10)
+    feed.core.close(feed.tick * TICK_S)
+    (trial,) = iter_trials(tmp_path / "ds")
+    assert trial.metadata["clock"]["audio"] == "arrival" and trial.metadata["clock"]["force"] == "controller"
+    assert trial.audio_start_time_s > 5000.0  # stored as it came
+    assert abs(trial.audio.size / SR - (trial.force_t_s[-1] - trial.force_t_s[0])) <= 2 * TICK_S
+    assert any("not one clock" in line for line in feed.lines)
+
+
+def test_a_pass_without_audio_is_skipped_with_the_reason_and_one_still_open_at_the_end_is_discarded(tmp_path):
+    feed = Feed(tmp_path)
+    feed.request("a")
+    feed.grind_pass("a", audio=False)
+    feed.event("a", "done")
+    feed.ticks(10, audio=False)
+    feed.request("b")
+    feed.event("b", "approach")
+    feed.ticks(30)
+    feed.core.close(feed.tick * TICK_S)
+    c = feed.core.counters
+    assert (c.trials_written, c.skipped_no_audio, c.discarded) == (0, 1, 1)
+    assert any("no audio arrived on audio/raw" in line for line in feed.lines)
+    assert not list((tmp_path / "ds").iterdir())
+
+
+def test_a_job_id_used_again_by_a_restarted_controller_is_a_new_job_with_its_own_trial(tmp_path):
+    feed = Feed(tmp_path)
+    for target in (2.0, 3.0):
+        feed.request("", target_n=target)
+        feed.grind_pass("job-1")
+        feed.event("job-1", "done")
+        feed.ticks(10)
+    feed.core.close(feed.tick * TICK_S)
+    trials = sorted(iter_trials(tmp_path / "ds"), key=lambda t: t.metadata["pass_start_t_s"])
+    assert [(t.name, t.target_force_n) for t in trials] == [("job-1_pass00", 2.0), ("job-1_pass00_2", 3.0)]
+    assert feed.core.counters.jobs_ended == 2
