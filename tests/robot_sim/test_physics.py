@@ -318,3 +318,63 @@ def test_the_arm_is_unloaded_when_the_disc_leaves_the_work():
         obs = cell.step(up)
     assert not obs.truth.in_contact
     assert np.all(cell.data.xfrc_applied[tool] == 0.0)
+
+
+def test_python_pairwise_sum_is_numpy_sum_bit_for_bit():
+    from afrg_robot_sim.process import NUMPY_SUM_MATCHES, numpy_sum
+
+    assert NUMPY_SUM_MATCHES  # else the process falls back to numpy (still right, but slower)
+    rng = np.random.default_rng(3)
+    for n in (1, 7, 8, 9, 40, 41, 127, 128, 129, 500):
+        x = rng.random(n) * 10.0 ** rng.uniform(-9.0, 0.0, n)
+        assert numpy_sum(x.tolist()) == float(np.add.reduce(x))
+
+
+def test_an_observation_keeps_its_depth_profile_while_grinding_goes_on():
+    cell = SimulatedCell(Scenario(material="sus304"), control_rate_hz=100.0)
+    driver = FixedPointDriver(cell, target_force_n=4.0)
+    obs = driver.run(2.5)
+    assert obs.truth.in_contact
+    early = cell.step(driver.command(obs))  # its truth not built yet: built below, 1 s later
+    profile_then = (cell.process.depth_m * 1e3).astype(np.float32)
+    later = driver.run(1.0, obs=early)
+    assert np.array_equal(early.truth.depth_mm, profile_then)
+    assert later.truth.depth_mm.max() > early.truth.depth_mm.max()  # the process went on
+    assert np.array_equal(later.truth.depth_mm, (cell.process.depth_m * 1e3).astype(np.float32))
+
+
+def test_messages_stamped_with_wall_time_keep_the_tick_content():
+    cell = SimulatedCell(Scenario(seed=2), control_rate_hz=100.0)
+    cell.reset()
+    obs = cell.step(np.full(6, 0.01))
+    audio, wrench, truth, state = obs.messages(stamp_s=1234.5)
+    assert (wrench.t, truth.t, state.t) == (1234.5, 1234.5, 1234.5)
+    assert audio.t == pytest.approx(1234.5 - audio.samples.size / audio.sample_rate_hz)
+    cached = obs.messages()
+    assert cached[0].t == obs.audio.t == audio.start_sample / audio.sample_rate_hz
+    assert cached[1].t == obs.t == 0.01
+    for stamped, sim in zip((audio, wrench, truth, state), cached):
+        for field in dataclasses.fields(sim):
+            if field.name != "t":
+                a, b = getattr(stamped, field.name), getattr(sim, field.name)
+                assert np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b, field.name
+
+
+@pytest.mark.parametrize("sensor_hz, substeps", [(500.0, 2), (150.0, 2), (100.0, 5), (1000.0, 1), (333.0, 3)])
+def test_ft_sensor_offers_of_a_period_equal_offers_one_by_one(sensor_hz, substeps):
+    from afrg_robot_sim.ft_sensor import FtSensor
+
+    settings = dataclasses.replace(Scenario().ft_sensor, rate_hz=sensor_hz)
+    batch = FtSensor(settings, np.random.default_rng(0))
+    single = FtSensor(settings, np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    dt = 0.01 / substeps
+    for tick in range(40):
+        fn, ft = rng.random(substeps + 1).tolist(), rng.random(substeps).tolist()
+        t0 = tick * 0.01
+        batch.offer_period(t0, dt, fn, ft)
+        for k in range(1, substeps + 1):
+            single.offer(t0 + k * dt, fn[k], ft[k - 1])
+        assert batch.reading_t == single.reading_t and batch._sample == single._sample
+        unit = (0.0, 0.0, 1.0, 0.1, 0.0, 0.0)
+        assert batch.read(unit, unit) == single.read(unit, unit)

@@ -325,3 +325,57 @@ def test_bench_render_reports_cost_per_chunk():
     assert figures["chunk_samples"] == HOP and figures["chunks"] == 20
     assert 0 < figures["p50_us"] <= figures["p99_us"]
     assert figures["realtime_factor"] > 0
+
+
+# --------------------------------------------------------------------------------------------
+# Fast paths give the same signal
+
+
+def varied_chunks(mic: ContactMicrophone, chunks: int = 60, seed: int = 2) -> np.ndarray:
+    """Render chunks of varied knot counts, sizes and states (in and out of contact)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(chunks):
+        k = (2, 3, 5)[i % 3]
+        n = (960, 17, 4000, 1, 961)[i % 5]
+        omega = 2 * np.pi * (260.0 + 320.0 * rng.random(k))
+        power = 80.0 * rng.random(k) * (i % 4 != 0)
+        force = 7.0 * rng.random(k) - 0.5
+        out.append(mic.render(omega, power, force, n))
+    return np.concatenate(out)
+
+
+def test_dense_interpolation_bases_give_the_per_interval_polynomials_signal(monkeypatch):
+    import afrg_robot_sim.sound as sound
+
+    fine = dataclasses.replace(NOISY, adc_bits=24)
+    dense = varied_chunks(ContactMicrophone(fine, seed=6))
+    monkeypatch.setattr(sound, "MAX_DENSE_BASIS_ITEMS", 0)  # every chunk by interval polynomials
+    by_interval = varied_chunks(ContactMicrophone(fine, seed=6))
+    assert np.max(np.abs(dense - by_interval)) <= 2 * 2.0 ** -23
+
+
+def test_lists_and_arrays_of_knots_render_the_same_chunk():
+    knots = [np.array([2500.0, 2450.0, 2400.0]), np.array([30.0, 40.0, 50.0]), np.array([3.0, 3.5, 4.0])]
+    as_arrays = ContactMicrophone(NOISY, seed=8).render(*knots, 960)
+    as_lists = ContactMicrophone(NOISY, seed=8).render(*(k.tolist() for k in knots), 960)
+    assert np.array_equal(as_arrays, as_lists)
+    with pytest.raises(ValueError):
+        ContactMicrophone(NOISY, seed=8).render([1.0, "x"], [0.0, 0.0], [0.0, 0.0], 960)
+    with pytest.raises(ValueError):
+        ContactMicrophone(NOISY, seed=8).render([1.0], [0.0], [0.0], 960)
+
+
+def test_machine_lines_summed_into_one_loop_equal_the_lines_one_by_one():
+    from afrg_robot_sim.sound import _LoopTable, _sine_loop, _summed_loops
+
+    s = MicrophoneSettings()
+    periods = [_sine_loop(f, 0.01, 0.3 * i, FS) for i, f in enumerate(s.ambient_line_frequencies_hz)]
+    summed = _summed_loops(periods, reach=4096)
+    assert len(summed) == 1  # the default lines share a 19200-sample period
+    separate = [_LoopTable(p, reach=4096) for p in periods]
+    for n in (4096, 1000, 4096, 333):
+        want = sum(line.take(n) for line in separate)
+        np.testing.assert_allclose(summed[0].take(n), want, rtol=0, atol=1e-15)
+    # lines without a short common period stay one loop each
+    assert len(_summed_loops([_sine_loop(f, 0.01, 0.0, FS) for f in (151.3, 299.7)], reach=4096)) == 2

@@ -2,8 +2,12 @@
 
 The disc is first put on the work at 4 N (not timed); the timed part steps the cell at f_c with
 the arm holding still in contact, so the contact, removal, wear, F/T and microphone models all
-run. Three figures: the bare step (audio rendered, messages not built), the step plus building
-all four messages of the tick (what the service publishes), and the microphone's share.
+run. Figures: the bare step (audio rendered, messages not built), the step plus building all
+four messages of the tick (what the service publishes), and where the bare step's time goes
+(MuJoCo, the grinding process, the microphone, the rest), from a third, instrumented pass.
+
+Real-time factors come from the total time of a pass (wall and CPU: CPU time is the fairer
+figure on a machine shared with other jobs); per-tick p50s from timing every tick.
 """
 
 from __future__ import annotations
@@ -11,23 +15,73 @@ from __future__ import annotations
 import argparse
 import os
 import time
+import types
 
 import numpy as np
 
-from afrg_shared.bench import format_table, report
+from afrg_shared.bench import format_table, percentiles, report
+
+#: the parts of a step the breakdown times, in the order they run
+PARTS = ("mujoco", "process", "microphone")
 
 
-def _measure(cell, seconds: float, build_messages: bool) -> tuple[float, float]:
-    """Wall and CPU seconds for ``seconds`` of simulation (CPU time is the fairer figure on a
-    machine shared with other jobs)."""
+def _measure(cell, n_ticks: int, build_messages: bool) -> dict:
+    """Wall and CPU seconds of ``n_ticks`` steps, and the per-tick wall times."""
     zero = np.zeros(6)
-    n = int(round(seconds * cell.control_rate_hz))
-    start, cpu_start = time.perf_counter(), time.process_time()
-    for _ in range(n):
-        obs = cell.step(zero)
+    step = cell.step
+    clock = time.perf_counter
+    ticks = np.empty(n_ticks)
+    start, cpu_start = clock(), time.process_time()
+    for i in range(n_ticks):
+        t = clock()
+        obs = step(zero)
         if build_messages:
             obs.messages()
-    return time.perf_counter() - start, time.process_time() - cpu_start
+        ticks[i] = clock() - t
+    return {"wall_s": clock() - start, "cpu_s": time.process_time() - cpu_start,
+            "tick": percentiles(ticks * 1e6)}
+
+
+def _breakdown(cell, n_ticks: int) -> dict[str, float]:
+    """Mean wall us per tick spent in each of :data:`PARTS` and in the rest of the step.
+
+    The calls are wrapped for this pass only (MuJoCo's through the cell module's ``mujoco``
+    name; the process's and the microphone's through instance attributes), so the other passes
+    run unwrapped. The wrappers' own cost (~0.3 us per call) lands in the parts.
+    """
+    from . import cell as cell_module
+
+    spent = dict.fromkeys(PARTS, 0.0)
+    clock = time.perf_counter
+
+    def timed(part, fn):
+        def call(*args, **kwargs):
+            t = clock()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                spent[part] += clock() - t
+        return call
+
+    real_mujoco = cell_module.mujoco
+    proxy = types.SimpleNamespace(**{name: getattr(real_mujoco, name) for name in dir(real_mujoco)
+                                     if not name.startswith("__")})
+    proxy.mj_step = timed("mujoco", real_mujoco.mj_step)
+    proxy.mj_kinematics = timed("mujoco", real_mujoco.mj_kinematics)
+    process, microphone = cell.process, cell.microphone
+    cell_module.mujoco = proxy
+    process.advance_period = timed("process", process.advance_period)
+    microphone.render = timed("microphone", microphone.render)
+    try:
+        total_s = _measure(cell, n_ticks, build_messages=False)["wall_s"]
+    finally:
+        cell_module.mujoco = real_mujoco
+        del process.advance_period
+        del microphone.render
+    out = {part: spent[part] / n_ticks * 1e6 for part in PARTS}
+    out["glue"] = total_s / n_ticks * 1e6 - sum(out.values())
+    out["total"] = total_s / n_ticks * 1e6
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -45,46 +99,53 @@ def main(argv: list[str] | None = None) -> int:
     driver = FixedPointDriver(cell, target_force_n=4.0)
     obs = driver.run(3.0)
     fn_start = obs.truth.fn_true_n
-    bare_s, bare_cpu_s = _measure(cell, args.seconds, build_messages=False)
-    full_s, full_cpu_s = _measure(cell, args.seconds, build_messages=True)
+    n_ticks = max(1, int(round(args.seconds * args.rate)))
+    simulated_s = n_ticks / args.rate
+    bare = _measure(cell, n_ticks, build_messages=False)
+    full = _measure(cell, n_ticks, build_messages=True)
+    parts = _breakdown(cell, n_ticks)
     fn_end = cell.process.fn
-
-    mic = cell.microphone
-    k = cell.n_substeps + 1
-    omega, power, force = np.full(k, 2500.0), np.full(k, 50.0), np.full(k, 4.0)
-    n_ticks = int(round(args.seconds * args.rate))
-    n_samples = int(round(cell.sample_rate_hz / args.rate))
-    start = time.perf_counter()
-    for _ in range(n_ticks):
-        mic.render(omega, power, force, n_samples)
-    mic_s = time.perf_counter() - start
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
 
     figures = {
         "control_rate_hz": args.rate,
-        "simulated_s": args.seconds,
-        "realtime_factor_step": args.seconds / bare_s,
-        "realtime_factor_step_and_messages": args.seconds / full_s,
-        "realtime_factor_step_cpu": args.seconds / bare_cpu_s,
-        "realtime_factor_step_and_messages_cpu": args.seconds / full_cpu_s,
-        "load_average_1min": load,
-        "us_per_tick_step": bare_s / n_ticks * 1e6,
-        "us_per_tick_step_and_messages": full_s / n_ticks * 1e6,
-        "us_per_tick_microphone": mic_s / n_ticks * 1e6,
+        "simulated_s": simulated_s,
+        "realtime_factor_step": simulated_s / bare["wall_s"],
+        "realtime_factor_step_and_messages": simulated_s / full["wall_s"],
+        "realtime_factor_step_cpu": simulated_s / bare["cpu_s"],
+        "realtime_factor_step_and_messages_cpu": simulated_s / full["cpu_s"],
+        "load_average_1min": load[0],
+        "load_average": list(load),
+        "us_per_tick_step": bare["wall_s"] / n_ticks * 1e6,
+        "us_per_tick_step_and_messages": full["wall_s"] / n_ticks * 1e6,
+        "us_per_tick_step_cpu": bare["cpu_s"] / n_ticks * 1e6,
+        "us_per_tick_step_and_messages_cpu": full["cpu_s"] / n_ticks * 1e6,
+        "p50_us_per_tick_step": bare["tick"]["p50"],
+        "p50_us_per_tick_step_and_messages": full["tick"]["p50"],
+        "p99_us_per_tick_step": bare["tick"]["p99"],
+        "us_per_tick_breakdown": parts,
+        "us_per_tick_microphone": parts["microphone"],
         "contact_force_n": [fn_start, fn_end],
         "target_realtime_factor": 50.0,
     }
+
+    def row(name, mean_us, p50_us, wall_s, cpu_s):
+        return [name, f"{mean_us:.0f}", f"{p50_us:.0f}", f"{simulated_s / wall_s:.1f}x",
+                f"{simulated_s / cpu_s:.1f}x"]
+
     rows = [
-        ["step (audio on)", f"{figures['us_per_tick_step']:.0f}", f"{figures['realtime_factor_step']:.1f}x",
-         f"{figures['realtime_factor_step_cpu']:.1f}x"],
-        ["step + 4 messages", f"{figures['us_per_tick_step_and_messages']:.0f}",
-         f"{figures['realtime_factor_step_and_messages']:.1f}x",
-         f"{figures['realtime_factor_step_and_messages_cpu']:.1f}x"],
-        ["of which microphone", f"{figures['us_per_tick_microphone']:.0f}", "", ""],
+        row("step (audio on)", figures["us_per_tick_step"], bare["tick"]["p50"], bare["wall_s"], bare["cpu_s"]),
+        row("step + 4 messages", figures["us_per_tick_step_and_messages"], full["tick"]["p50"],
+            full["wall_s"], full["cpu_s"]),
     ]
-    table = format_table(["in-process, f_c = %g Hz, in contact" % args.rate, "us/tick (wall)",
+    table = format_table(["in-process, f_c = %g Hz, in contact" % args.rate, "us/tick (wall)", "p50 us",
                           "sim s / wall s", "sim s / CPU s"], rows)
-    report("sim", figures, table + f"\ntarget: >= 50x real time; load average {load:.1f} on this machine",
+    split = format_table(["where a bare step's time goes (instrumented pass)", "us/tick (wall)", "share"],
+                         [[name, f"{parts[name]:.0f}", f"{parts[name] / parts['total']:.0%}"]
+                          for name in (*PARTS, "glue")])
+    report("sim", figures, table + "\n\n" + split
+           + f"\ntarget: >= 50x real time (<= 200 us per tick); load average "
+             f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1 / 5 / 15 min) on this machine",
            args.json)
     return 0
 

@@ -26,10 +26,12 @@ from afrg_shared.messages import MAX_FORCE_N, AudioChunk, ProcessTruth, RobotSta
 
 from .ft_sensor import FtSensor
 from .model import CellModel, build_cell_model
-from .process import GrindingProcess
+from .process import GrindingProcess, numpy_sum
 from .scenario import Scenario, load_scenario
 
 __all__ = ["SimulatedCell", "Scenario", "load_scenario", "Observation", "home_q_rad"]
+
+_FLOAT64 = np.dtype(np.float64)  # native float64 arrays carry this very object (an identity test)
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -47,54 +49,88 @@ def home_q_rad() -> np.ndarray:
 class Observation:
     """Everything the cell publishes for one tick.
 
-    The four messages are built (and validated) on first access, so a consumer that reads only
-    some of them does not pay for the others.
+    The step stores plain snapshots (floats, lists, the sample array and a copy-on-write depth
+    profile); the four messages are built (and validated) on first access, so a consumer that
+    reads only some of them does not pay for the others.
     """
 
-    __slots__ = ("tick", "t", "_raw", "_robot_state", "_wrench", "_audio", "_truth")
+    __slots__ = ("tick", "t", "_state", "_ft", "_sound", "_process", "_depth_m",
+                 "_robot_state", "_wrench", "_audio", "_truth")
 
-    def __init__(self, tick: int, t: float, raw: dict) -> None:
+    def __init__(self, tick: int, t: float, state: tuple, ft: tuple, sound: tuple, process: tuple,
+                 depth_m: np.ndarray) -> None:
         self.tick = tick
         self.t = t
-        self._raw = raw
+        self._state = state  # (q, dq, tcp position, tcp rotation matrix row-major): lists
+        self._ft = ft  # (reading [fx fy fz tx ty tz], normal force)
+        self._sound = sound  # (time of the first sample, sample rate, start sample, samples)
+        self._process = process  # ProcessTruth's scalars, in its field order
+        self._depth_m = depth_m  # not written to again (GrindingProcess.share_depth)
         self._robot_state = self._wrench = self._audio = self._truth = None
+
+    def _make_robot_state(self, t: float) -> RobotState:
+        q, dq, tcp, xmat = self._state
+        quat = np.empty(4)
+        mujoco.mju_mat2Quat(quat, np.array(xmat))
+        return RobotState(seq=self.tick, t=t, tick=self.tick, q_rad=np.array(q), dq_rad_s=np.array(dq),
+                          tcp_pos_m=np.array(tcp), tcp_quat_wxyz=quat)
+
+    def _make_wrench(self, t: float) -> Wrench:
+        reading, normal_force = self._ft
+        return Wrench(seq=self.tick, t=t, tick=self.tick, force_n=np.array(reading[:3]),
+                      torque_nm=np.array(reading[3:]), normal_force_n=normal_force)
+
+    def _make_audio(self, t: float) -> AudioChunk:
+        _, fs, start_sample, samples = self._sound
+        return AudioChunk(seq=self.tick, t=t, tick=self.tick, sample_rate_hz=fs,
+                          start_sample=start_sample, samples=samples, source="sim")
+
+    def _make_truth(self, t: float) -> ProcessTruth:
+        omega, mu, sharpness, fn, ft, in_contact, removed_mm3, x0, dx = self._process
+        return ProcessTruth(
+            seq=self.tick, t=t, tick=self.tick, tool_speed_rad_s=omega, mu=mu, sharpness=sharpness,
+            # beyond the message range only if the arm is driven centimetres into the bar
+            fn_true_n=min(fn, MAX_FORCE_N), ft_true_n=min(ft, MAX_FORCE_N), in_contact=in_contact,
+            removed_volume_mm3=removed_mm3, depth_x0_m=x0, depth_dx_m=dx,
+            depth_mm=(self._depth_m * 1e3).astype(np.float32))
 
     @property
     def robot_state(self) -> RobotState:
         if self._robot_state is None:
-            r = self._raw
-            self._robot_state = RobotState(seq=self.tick, t=self.t, tick=self.tick, q_rad=r["q"],
-                                           dq_rad_s=r["dq"], tcp_pos_m=r["tcp"], tcp_quat_wxyz=r["quat"])
+            self._robot_state = self._make_robot_state(self.t)
         return self._robot_state
 
     @property
     def wrench(self) -> Wrench:
         if self._wrench is None:
-            r = self._raw
-            self._wrench = Wrench(seq=self.tick, t=self.t, tick=self.tick, force_n=r["force"],
-                                  torque_nm=r["torque"], normal_force_n=r["normal_force"])
+            self._wrench = self._make_wrench(self.t)
         return self._wrench
 
     @property
     def audio(self) -> AudioChunk:
         if self._audio is None:
-            r = self._raw
-            self._audio = AudioChunk(seq=self.tick, t=r["audio_t"], tick=self.tick,
-                                     sample_rate_hz=r["fs"], start_sample=r["start_sample"],
-                                     samples=r["samples"], source="sim")
+            self._audio = self._make_audio(self._sound[0])
         return self._audio
 
     @property
     def truth(self) -> ProcessTruth:
         if self._truth is None:
-            r = self._raw
-            self._truth = ProcessTruth(seq=self.tick, t=self.t, tick=self.tick, depth_mm=r["depth_mm"],
-                                       **r["truth"])
+            self._truth = self._make_truth(self.t)
         return self._truth
 
-    def messages(self) -> tuple[AudioChunk, Wrench, ProcessTruth, RobotState]:
-        """The tick's messages in lock-step publishing order."""
-        return self.audio, self.wrench, self.truth, self.robot_state
+    def messages(self, stamp_s: float | None = None) -> tuple[AudioChunk, Wrench, ProcessTruth, RobotState]:
+        """The tick's messages in lock-step publishing order.
+
+        With ``stamp_s`` (real-time mode: monotonic wall time) the messages are built afresh
+        with ``t = stamp_s``, the audio chunk's ``t`` being its first sample's,
+        ``stamp_s - duration`` (not below 0); without it they are the cached ones, stamped with
+        simulation time.
+        """
+        if stamp_s is None:
+            return self.audio, self.wrench, self.truth, self.robot_state
+        _, fs, _, samples = self._sound
+        return (self._make_audio(max(0.0, stamp_s - samples.size / fs)), self._make_wrench(stamp_s),
+                self._make_truth(stamp_s), self._make_robot_state(stamp_s))
 
 
 class CommandError(ValueError):
@@ -112,7 +148,8 @@ class SimulatedCell:
         Control frequency f_c; one :meth:`step` advances ``1 / f_c`` seconds.
     microphone_factory : callable, optional
         ``factory(settings, seed)`` returning an object with the ``ContactMicrophone.render``
-        interface; defaults to :class:`afrg_robot_sim.sound.ContactMicrophone`.
+        interface (it is given lists of K floats); defaults to
+        :class:`afrg_robot_sim.sound.ContactMicrophone`.
     """
 
     def __init__(self, scenario: Scenario, control_rate_hz: float = 100.0, *,
@@ -132,6 +169,11 @@ class SimulatedCell:
         self.process = GrindingProcess(scenario)
         self.max_joint_speed_rad_s = scenario.arm.max_joint_speed_rad_s
         self.sample_rate_hz = int(scenario.microphone.sample_rate_hz)
+        # S(i) = floor(i * fs / f_c) is exactly i * (fs / f_c) when f_c is a whole number of
+        # hertz dividing fs (100 Hz at 96 kHz: 960 samples a tick)
+        fc = self.control_rate_hz
+        exact = fc.is_integer() and self.sample_rate_hz % int(fc) == 0
+        self._samples_per_tick = self.sample_rate_hz // int(fc) if exact else 0
         if microphone_factory is None:
             from .sound import ContactMicrophone
             microphone_factory = ContactMicrophone
@@ -143,7 +185,20 @@ class SimulatedCell:
         self._normal_list = self._normal.tolist()
         self._tcp_in_flange_list = self._tcp_in_flange.tolist()
         friction = np.array([0.0, -1.0, 0.0])
-        self._wrench_t = np.concatenate([friction, _cross(self._tcp_in_flange, friction)])
+        self._wrench_t = np.concatenate([friction, _cross(self._tcp_in_flange, friction)]).tolist()
+        # Views into MjData, taken once: MuJoCo never reallocates them, and each attribute
+        # access of the bindings builds a new array object (~0.3 us).
+        d, cm = self.data, self.cell_model
+        self._ctrl_pair = d.ctrl.reshape(2, -1)  # ctrl = [dq, dq]: position and velocity servos
+        self._xfrc_tool = d.xfrc_applied[cm.tool_body]
+        self._xipos_tool = d.xipos[cm.tool_body]
+        self._tcp_xpos = d.site_xpos[cm.tcp_site]
+        self._tcp_xmat = d.site_xmat[cm.tcp_site]
+        self._flange_xmat = d.site_xmat[cm.flange_site]
+        self._ctrl_pair_is_view = np.shares_memory(self._ctrl_pair, d.ctrl)
+        self._read_q = _list_reader(d.qpos, cm.qpos_adr)
+        self._read_dq = _list_reader(d.qvel, cm.dof_adr)
+        self._depth_x0_m, self._depth_dx_m = self.process.x0_m, self.process.dx_m
         #: commands whose speed was scaled down to the joint speed limit
         self.clamped_commands = 0
         self.reset()
@@ -167,14 +222,17 @@ class SimulatedCell:
         self._force_world = None  # mean contact force of the last period (world), None = none
         self.data.xfrc_applied[:] = 0.0
         self._arm_loaded = False
-        self._tcp = d.site_xpos[cm.tcp_site].copy()
+        self._tcp = self._tcp_xpos.tolist()
         self._update_wrench_basis()
         self.ft_sensor.offer(0.0, 0.0, 0.0)
+        # the process's rows of a period (now, then each sub-step's end): plain lists, since
+        # they are written element by element and read as floats
         self._n_rows = self.n_substeps + 1
-        self._omega = np.empty(self._n_rows)
-        self._power = np.empty(self._n_rows)
-        self._fn = np.empty(self._n_rows)
+        self._omega = [0.0] * self._n_rows
+        self._power = [0.0] * self._n_rows
+        self._fn = [0.0] * self._n_rows
         self._ft = [0.0] * self.n_substeps
+        self._sample_end = 0
         return self._observe(np.zeros(0, dtype=np.float32), 0)
 
     # ------------------------------------------------------------------ stepping
@@ -208,46 +266,62 @@ class SimulatedCell:
 
     def step(self, dq_cmd_rad_s) -> Observation:
         """Apply a joint velocity command (rad/s) for one control period; observe the next tick."""
-        dq = self.validate_command(dq_cmd_rad_s)
-        m, d, cm = self.model, self.data, self.cell_model
-        d.ctrl[:6] = dq
-        d.ctrl[6:] = dq
+        dq = dq_cmd_rad_s
+        # fast path of validate_command without its defensive copy: dq is only read, right here
+        if not (type(dq) is np.ndarray and dq.dtype is _FLOAT64 and dq.shape == (6,)):
+            dq = self.validate_command(dq)
+        else:
+            values = dq.tolist()
+            total = sum(values)
+            if total - total != 0.0 or max(max(values), -min(values)) > self.max_joint_speed_rad_s:
+                dq = self.validate_command(dq)  # raises, or scales down and counts
+        if self._ctrl_pair_is_view:
+            self._ctrl_pair[...] = dq  # (Ellipsis: the cheapest whole-array assignment)
+        else:  # pragma: no cover - the bindings always expose ctrl as one contiguous array
+            self.data.ctrl[:6] = dq
+            self.data.ctrl[6:] = dq
         f = self._force_world
         if self._apply_contact_force and f is not None:
-            d.xfrc_applied[cm.tool_body, :3] = f
-            d.xfrc_applied[cm.tool_body, 3:] = _cross(self._tcp - d.xipos[cm.tool_body], f)
+            # the mean contact force of the last period at the TCP, as a wrench on the tool body
+            f0, f1, f2 = f
+            p0, p1, p2 = self._tcp
+            c0, c1, c2 = self._xipos_tool.tolist()
+            r0, r1, r2 = p0 - c0, p1 - c1, p2 - c2
+            self._xfrc_tool[...] = (f0, f1, f2, r1 * f2 - r2 * f1, r2 * f0 - r0 * f2, r0 * f1 - r1 * f0)
             self._arm_loaded = True
         elif self._arm_loaded:  # the disc left the work: unload the arm
-            d.xfrc_applied[cm.tool_body] = 0.0
+            self._xfrc_tool[...] = 0.0
             self._arm_loaded = False
+        m, d = self.model, self.data
         mujoco.mj_step(m, d, nstep=self.n_physics_steps)
         mujoco.mj_kinematics(m, d)
-        tcp_end = d.site_xpos[cm.tcp_site].copy()
-        x0, y0, z0 = self._tcp.tolist()
-        x1, y1, z1 = tcp_end.tolist()
+        tcp_end = self._tcp_xpos.tolist()
 
-        proc = self.process
         t0 = self.tick * self.period_s
         dt = self.substep_s
         n = self.n_substeps
         fn_rows, ft_rows = self._fn, self._ft
-        proc.advance_period(t0, dt, n, (x0, y0, z0), (x1, y1, z1), self._omega, self._power, fn_rows, ft_rows)
-        offer = self.ft_sensor.offer
-        for k in range(1, n + 1):
-            offer(t0 + k * dt, fn_rows[k], ft_rows[k - 1])
-        fn_sum = float(fn_rows[1:].sum())
-        ft_sum = float(sum(ft_rows))
+        self.process.advance_period(t0, dt, n, self._tcp, tcp_end, self._omega, self._power, fn_rows, ft_rows)
+        self.ft_sensor.offer_period(t0, dt, fn_rows, ft_rows)
         self._tcp = tcp_end
         self._update_wrench_basis()
+        fn_sum = numpy_sum(fn_rows[1:])  # (as numpy summed the rows when they were an array)
         if fn_sum > 0.0:
-            self._force_world = (fn_sum / n) * self._normal + (ft_sum / n) * self._friction_dir_world
+            fn_mean, ft_mean = fn_sum / n, sum(ft_rows) / n
+            n0, n1, n2 = self._normal_list
+            d0, d1, d2 = self._friction_dir_world
+            self._force_world = (fn_mean * n0 + ft_mean * d0, fn_mean * n1 + ft_mean * d1,
+                                 fn_mean * n2 + ft_mean * d2)
         else:
             self._force_world = None
 
         self.tick += 1
-        s0 = self._sample_index(self.tick - 1)
-        n_samples = self._sample_index(self.tick) - s0
-        samples = self.microphone.render(self._omega, self._power, fn_rows, n_samples)
+        s0 = self._sample_end
+        if self._samples_per_tick:  # an integer number of samples per tick: S(i) = i * that
+            self._sample_end = s1 = s0 + self._samples_per_tick
+        else:
+            self._sample_end = s1 = self._sample_index(self.tick)
+        samples = self.microphone.render(self._omega, self._power, fn_rows, s1 - s0)
         return self._observe(samples, s0)
 
     # ------------------------------------------------------------------ views
@@ -257,18 +331,17 @@ class SimulatedCell:
 
     def _update_wrench_basis(self) -> None:
         """Flange-frame wrenches of a unit normal force and a unit friction force at the TCP."""
-        d, cm = self.data, self.cell_model
-        r = d.site_xmat[cm.flange_site].tolist()  # row-major world <- flange
+        r = self._flange_xmat.tolist()  # row-major world <- flange
         # The disc spins about +tool z; its rim moves along +tool y at the contact, so friction
         # on the disc points along -tool y (tool axes = flange axes).
-        self._friction_dir_world = np.array([-r[1], -r[4], -r[7]])
+        self._friction_dir_world = (-r[1], -r[4], -r[7])
         n0, n1, n2 = self._normal_list
         f_n = (r[0] * n0 + r[3] * n1 + r[6] * n2, r[1] * n0 + r[4] * n1 + r[7] * n2,
                r[2] * n0 + r[5] * n1 + r[8] * n2)  # the world normal in flange coordinates
         self._normal_in_flange = f_n
         p0, p1, p2 = self._tcp_in_flange_list
-        self._wrench_n = np.array([f_n[0], f_n[1], f_n[2], p1 * f_n[2] - p2 * f_n[1],
-                                   p2 * f_n[0] - p0 * f_n[2], p0 * f_n[1] - p1 * f_n[0]])
+        self._wrench_n = (f_n[0], f_n[1], f_n[2], p1 * f_n[2] - p2 * f_n[1],
+                          p2 * f_n[0] - p0 * f_n[2], p0 * f_n[1] - p1 * f_n[0])
 
     def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """TCP position (m) and rotation matrix (world <- tool) now."""
@@ -287,24 +360,25 @@ class SimulatedCell:
         return self.data.qpos[self.cell_model.qpos_adr].copy()
 
     def _observe(self, samples: np.ndarray, start_sample: int) -> Observation:
-        d, cm, proc = self.data, self.cell_model, self.process
+        proc = self.process
         tick = self.tick
-        quat = np.empty(4)
-        mujoco.mju_mat2Quat(quat, d.site_xmat[cm.tcp_site])
         reading = self.ft_sensor.read(self._wrench_n, self._wrench_t)
-        fx, fy, fz = reading[:3].tolist()
         a0, a1, a2 = self._normal_in_flange
-        raw = {
-            "q": d.qpos[cm.qpos_adr], "dq": d.qvel[cm.dof_adr], "tcp": d.site_xpos[cm.tcp_site].copy(),
-            "quat": quat, "force": reading[:3], "torque": reading[3:],
-            "normal_force": a0 * fx + a1 * fy + a2 * fz,
-            "audio_t": start_sample / self.sample_rate_hz, "fs": self.sample_rate_hz,
-            "start_sample": start_sample, "samples": samples,
-            "depth_mm": (proc.depth_m * 1e3).astype(np.float32),
-            "truth": {"tool_speed_rad_s": proc.omega, "mu": proc.mu, "sharpness": proc.sharpness,
-                      # beyond the message range only if the arm is driven centimetres into the bar
-                      "fn_true_n": min(proc.fn, MAX_FORCE_N), "ft_true_n": min(proc.ft, MAX_FORCE_N), "in_contact": proc.in_contact,
-                      "removed_volume_mm3": proc.removed_volume_mm3, "depth_x0_m": proc.x0_m,
-                      "depth_dx_m": proc.dx_m},
-        }
-        return Observation(tick, tick * self.period_s, raw)
+        return Observation(
+            tick, tick * self.period_s,
+            (self._read_q(), self._read_dq(), self._tcp, self._tcp_xmat.tolist()),
+            (reading, a0 * reading[0] + a1 * reading[1] + a2 * reading[2]),
+            (start_sample / self.sample_rate_hz, self.sample_rate_hz, start_sample, samples),
+            (proc.omega, proc.mu, proc.sharpness, proc.fn, proc.ft, proc.in_contact,
+             proc.removed_volume_mm3, self._depth_x0_m, self._depth_dx_m),
+            proc.share_depth())  # copy-on-write: converted to mm when the truth is built
+
+
+def _list_reader(values: np.ndarray, index: np.ndarray):
+    """A function returning ``values[index]`` as a list of floats. When ``index`` is a run of
+    consecutive addresses (the UR5's joints are) it is a view's ``tolist``: one call per tick."""
+    lo = int(index[0])
+    if np.array_equal(index, np.arange(lo, lo + index.size)):
+        return values[lo:lo + index.size].tolist
+    index = index.copy()
+    return lambda: values[index].tolist()

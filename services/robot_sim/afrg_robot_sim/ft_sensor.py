@@ -21,24 +21,25 @@ class FtSensor:
         self.period_s = 1.0 / settings.rate_hz
         self._sigma = np.array([settings.force_noise_n] * 3 + [settings.torque_noise_nm] * 3)
         self._rng = rng
-        self._range = np.array([settings.force_range_n] * 3 + [settings.torque_range_nm] * 3)
+        self._range = [settings.force_range_n] * 3 + [settings.torque_range_nm] * 3
         # below this true force no axis can saturate (torque lever <= 0.5 m), so skip the clip
         self._clip_above_n = 0.5 * min(settings.force_range_n, settings.torque_range_nm / 0.5)
-        self._noise = np.empty((0, 6))
+        self._noise: list = []
         self._next = 0
         self.reset()
 
     def reset(self) -> None:
         self._k_next = 0  # index of the next sensor sample instant
-        self.reading = np.zeros(6)
+        self.reading = [0.0] * 6
         self.reading_t = 0.0
         self._sample: tuple[float, float] | None = None
 
-    def _draw(self) -> np.ndarray:
+    def _draw(self) -> list:
         if self._next >= len(self._noise):
-            self._noise = self._rng.standard_normal((_NOISE_BLOCK, 6)) * self._sigma
+            # drawn as before (one (block, 6) array), kept as rows of Python floats
+            self._noise = (self._rng.standard_normal((_NOISE_BLOCK, 6)) * self._sigma).tolist()
             self._next = 0
-        row = self._noise[self._next].copy()
+        row = self._noise[self._next]
         self._next += 1
         return row
 
@@ -51,17 +52,50 @@ class FtSensor:
         self.reading_t = (self._k_next - 1) * self.period_s
         self._sample = (fn, ft)
 
-    def read(self, wrench_n: np.ndarray, wrench_t: np.ndarray) -> np.ndarray:
-        """The latest reading (fx fy fz tx ty tz, flange frame): ``fn * wrench_n + ft * wrench_t``
-        (the flange wrenches of unit forces at the TCP) plus noise, saturated at the range."""
+    def offer_period(self, t0: float, dt: float, fn_rows, ft_rows) -> None:
+        """:meth:`offer` at the ends of a period's sub-steps: ``t0 + k dt`` with ``fn_rows[k]``
+        and ``ft_rows[k - 1]`` for k = 1 .. len(ft_rows)."""
+        period = self.period_s
+        k_next = self._k_next
+        n = len(ft_rows)
+        due = 0  # the last sub-step whose end reached a sensor instant
+        if dt >= 1.5 * period:
+            # a sensor instant falls in every sub-step, so the last offer is kept whatever the
+            # earlier ones did, and the earlier ones are overwritten: offer only the last
+            t = t0 + n * dt
+            if t + 1e-12 >= k_next * period:
+                k_next = int((t + 1e-12) // period) + 1
+                due = n
+        else:
+            for k in range(1, n + 1):
+                t = t0 + k * dt
+                if t + 1e-12 >= k_next * period:
+                    k_next = int((t + 1e-12) // period) + 1
+                    due = k
+        if due:
+            self._k_next = k_next
+            self.reading_t = (k_next - 1) * period
+            self._sample = (fn_rows[due], ft_rows[due - 1])
+
+    def read(self, wrench_n, wrench_t) -> list:
+        """The latest reading ``[fx, fy, fz, tx, ty, tz]`` (flange frame, a list the caller must
+        not modify): ``fn * wrench_n + ft * wrench_t`` (the flange wrenches of unit forces at
+        the TCP, 6-sequences) plus noise, saturated at the range."""
         if self._sample is not None:
             fn, ft = self._sample
             self._sample = None
-            reading = self._draw()  # a fresh row: noise + the true wrench
-            reading += fn * wrench_n
+            e0, e1, e2, e3, e4, e5 = self._draw()  # a fresh row: noise + the true wrench
+            a0, a1, a2, a3, a4, a5 = wrench_n
+            # plain floats: the same operations, in the same order, as the numpy expression
+            # noise + fn * wrench_n + ft * wrench_t, without six-element array overhead
             if ft != 0.0:
-                reading += ft * wrench_t
-            if fn + abs(ft) > self._clip_above_n:
-                np.clip(reading, -self._range, self._range, out=reading)  # the sensor saturates
+                b0, b1, b2, b3, b4, b5 = wrench_t
+                reading = [e0 + fn * a0 + ft * b0, e1 + fn * a1 + ft * b1, e2 + fn * a2 + ft * b2,
+                           e3 + fn * a3 + ft * b3, e4 + fn * a4 + ft * b4, e5 + fn * a5 + ft * b5]
+            else:
+                reading = [e0 + fn * a0, e1 + fn * a1, e2 + fn * a2, e3 + fn * a3, e4 + fn * a4,
+                           e5 + fn * a5]
+            if fn + abs(ft) > self._clip_above_n:  # the sensor saturates
+                reading = [min(max(v, -r), r) for v, r in zip(reading, self._range)]
             self.reading = reading
         return self.reading

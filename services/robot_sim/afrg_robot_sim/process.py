@@ -25,6 +25,56 @@ from .scenario import Scenario
 _MM3_PER_M3 = 1e9
 
 
+
+def numpy_sum(values: list) -> float:
+    """``float(np.add.reduce(np.array(values)))``, computed on the list, bit for bit.
+
+    numpy sums a contiguous float64 vector pairwise: below 8 items one by one from 0.0; up to
+    128 items in eight interleaved partial sums joined as a tree, then the remainder one by one.
+    Doing the same in Python on the disc's ~40 cells is several microseconds cheaper than
+    numpy's reduction machinery inside the simulation loop (whose code is cold there). Checked
+    against numpy at import (:data:`NUMPY_SUM_MATCHES`); longer lists, or a numpy that sums
+    differently, are summed by numpy.
+    """
+    n = len(values)
+    if n < 8:
+        total = 0.0
+        for v in values:
+            total += v
+        return total
+    if n > 128 or not NUMPY_SUM_MATCHES:
+        return float(np.add.reduce(np.array(values)))
+    m = n - n % 8
+    s0, s1, s2, s3, s4, s5, s6, s7 = values[:8]
+    for i in range(8, m, 8):
+        a0, a1, a2, a3, a4, a5, a6, a7 = values[i:i + 8]
+        s0 += a0
+        s1 += a1
+        s2 += a2
+        s3 += a3
+        s4 += a4
+        s5 += a5
+        s6 += a6
+        s7 += a7
+    total = ((s0 + s1) + (s2 + s3)) + ((s4 + s5) + (s6 + s7))
+    for v in values[m:]:
+        total += v
+    return total
+
+
+def _numpy_sum_matches() -> bool:
+    rng = np.random.default_rng(20240601)
+    for n in range(1, 129):
+        x = rng.random(n) * 10.0 ** rng.uniform(-9.0, 0.0, n)
+        if numpy_sum(x.tolist()) != float(np.add.reduce(x)):
+            return False  # pragma: no cover - a numpy that sums differently
+    return True
+
+
+NUMPY_SUM_MATCHES = True
+NUMPY_SUM_MATCHES = _numpy_sum_matches()
+
+
 class GrindingProcess:
     """Tool + contact + workpiece + wear state of one run (see the module docstring)."""
 
@@ -63,12 +113,16 @@ class GrindingProcess:
         self._initial_sharpness = scenario.disc_sharpness
         self._running = tool.running_at_start
         self._speed_slope = self.tau_s / self.w0 + self.b
+        # memos of _window and _lateral_lift (NaN: none yet; both are pure functions of x, y)
+        self._last_window_x, self._last_window = math.nan, (0, 0)
+        self._last_lift_y, self._last_lift = math.nan, None
         self.reset()
 
     # ------------------------------------------------------------------ state
 
     def reset(self) -> None:
         self.depth_m = np.zeros(self.n_cells)
+        self._depth_shared = False  # depth_m was handed out by share_depth(): copy before writing
         self.sharpness = float(self._initial_sharpness)
         self.omega = self.no_load_speed() if self._running else 0.0
         self.fn = 0.0
@@ -95,13 +149,24 @@ class GrindingProcess:
 
     def _window(self, x: float) -> tuple[int, int]:
         """Depth cells covered by a disc centred at edge coordinate ``x`` (may be empty)."""
+        if x == self._last_window_x:  # a period's start is the last period's end
+            return self._last_window
         lo = math.ceil((x - self.half_width_m - self.x0_m) / self.dx_m - 1e-9)
         hi = math.floor((x + self.half_width_m - self.x0_m) / self.dx_m + 1e-9) + 1
-        return max(lo, 0), min(hi, self.n_cells)
+        window = max(lo, 0), min(hi, self.n_cells)
+        self._last_window_x, self._last_window = x, window
+        return window
 
     def _lateral_lift(self, y: float) -> float | None:
         """Height of the disc periphery above its lowest point where it meets the bar
         (0 over the bar; the disc is a circle across it), or None if it misses the bar."""
+        if y == self._last_lift_y:  # a period's start is the last period's end
+            return self._last_lift
+        lift = self._compute_lateral_lift(y)
+        self._last_lift_y, self._last_lift = y, lift
+        return lift
+
+    def _compute_lateral_lift(self, y: float) -> float | None:
         dy = abs(y - self.y_m) - self.half_thickness_m
         if dy <= 0.0:
             return 0.0
@@ -166,6 +231,8 @@ class GrindingProcess:
             volume = work / self.u_j_m3
             # Share the removed volume among the cells by their share of the force.
             pen *= volume * self.depth_per_volume_m / self._pen_total
+            if self._depth_shared:
+                self._own_depth()
             self.depth_m[cells] += pen
             self.removed_volume_m3 += volume
             self._wear(work)
@@ -175,24 +242,27 @@ class GrindingProcess:
         self.in_contact = fn > 0.0
 
     def advance_period(self, t0: float, dt: float, n: int, start: tuple[float, float, float],
-                       end: tuple[float, float, float], omega: np.ndarray, power: np.ndarray,
-                       fn_out: np.ndarray, ft_out: list) -> None:
+                       end: tuple[float, float, float], omega: list, power: list,
+                       fn_out: list, ft_out: list) -> None:
         """``n`` sub-steps of ``dt`` while the TCP moves straight from ``start`` to ``end``.
 
         Fills ``omega``, ``power``, ``fn_out`` (n + 1 rows: now, then each sub-step's end) and
-        ``ft_out`` (n rows). Same result as :meth:`advance` per sub-step; when the disc covers
-        the same cells for the whole period and every covered cell stays in contact (the usual
-        case while grinding), the cells' updates are composed into one affine map instead of
-        touching the profile every sub-step.
+        ``ft_out`` (n rows); lists or arrays. Same result as :meth:`advance` per sub-step; when
+        the disc covers the same cells for the whole period and every covered cell stays in
+        contact (the usual case while grinding), the cells' updates are composed into one affine
+        map instead of touching the profile every sub-step.
         """
         x0, y0, z0 = start
         x1, y1, z1 = end
         z_rate = (z1 - z0) / (n * dt)
         omega[0], power[0], fn_out[0] = self.omega, self.power_w, self.fn
+        # start before end: the memos of _lateral_lift and _window hold the last period's end
+        lift_start = self._lateral_lift(y0)
         lift = self._lateral_lift(y1)
-        if lift is not None and self._lateral_lift(y0) == lift and min(z0, z1) + lift < self.top_z_m:
+        if lift is not None and lift_start == lift and min(z0, z1) + lift < self.top_z_m:
+            window_start = self._window(x0)
             lo, hi = self._window(x1)
-            if hi > lo and self._window(x0) == (lo, hi) and self._advance_in_full_contact(
+            if hi > lo and window_start == (lo, hi) and self._advance_in_full_contact(
                     t0, dt, n, z0 + lift, z1 + lift, z_rate, lo, hi, omega, power, fn_out, ft_out):
                 return
         for k in range(1, n + 1):
@@ -203,49 +273,89 @@ class GrindingProcess:
             ft_out[k - 1] = self.ft
 
     def _advance_in_full_contact(self, t0, dt, n, z0, z1, z_rate, lo, hi, omega, power, fn_out, ft_out) -> bool:
+        # The sub-step loop of advance() with _tool() and _wear() written out on local floats
+        # (same operations in the same order): this runs on every tick of a grinding run.
+        if self._depth_shared:
+            self._own_depth()
         window = self.depth_m[lo:hi]
         m = hi - lo
-        depth_sum = float(window.sum())
-        depth_max = float(window.max())
-        saved = (self.omega, self.sharpness, self.friction_work_j, self.removed_volume_m3)
+        cells = window.tolist()  # ~40 floats: Python beats numpy's per-call cost (same bits)
+        depth_sum = numpy_sum(cells)
+        depth_max = max(cells)
         damping = max(0.0, 1.0 - self.damping_s_m * z_rate)
         k_cell = self.k_cell_n_m * damping
         top = self.top_z_m
+        mu_worn, mu_span = self.mu_worn, self.mu_sharp - self.mu_worn
+        w = self.omega
+        sharpness, work_total, removed = self.sharpness, self.friction_work_j, self.removed_volume_m3
+        tau_s, w0, inertia, radius = self.tau_s, self.w0, self.inertia, self.radius_m
+        tau_c, slope, rw, ripple = self.tau_c, self._speed_slope, self.ripple_w, self.ripple
+        u, depth_per_volume, wear_work = self.u_j_m3, self.depth_per_volume_m, self.wear_work_j
+        cos, exp = math.cos, math.exp
         alpha, beta = 1.0, 0.0  # d_j -> alpha * d_j + beta over the period
         lowest_surface_reach = math.inf
         fn = ft = pw = 0.0
+        dz = z1 - z0
+        w_den = inertia + dt * slope  # (loop invariants: the same values as computed inside)
         for k in range(1, n + 1):
-            reach = top - (z0 + (z1 - z0) * (k / n))  # depth the disc bottom reaches
+            reach = top - (z0 + dz * (k / n))  # depth the disc bottom reaches
             total = m * reach - depth_sum  # sum of penetrations if every cell is in contact
             if total <= 0.0:
-                break
-            lowest_surface_reach = min(lowest_surface_reach, reach)
+                return False  # nothing was written back: the caller redoes the period cell by cell
+            if reach < lowest_surface_reach:
+                lowest_surface_reach = reach
             fn = k_cell * total
-            ft = self.mu * fn
-            v_r = self._tool(t0 + (k - 1) * dt, dt, ft)
+            ft = (mu_worn + mu_span * sharpness) * fn
+            # motor: as _tool()
+            ts = t0 + (k - 1) * dt
+            ripple_int = (ripple * (cos(rw * ts) - cos(rw * (ts + dt))) / rw) if rw > 0 else 0.0
+            motor_avg = tau_s * (1.0 - w / w0)
+            if motor_avg < 0.0:
+                motor_avg = 0.0
+            drive = tau_s - ft * radius - (tau_c if w > 0.0 else 0.0)
+            w_new = (inertia * w + dt * drive + motor_avg * ripple_int) / w_den
+            if w_new < 0.0:
+                w_new = 0.0
+            v_r = 0.5 * (w + w_new) * radius
+            w = w_new
             pw = ft * v_r
             work = pw * dt
-            volume = work / self.u_j_m3
-            c = volume * self.depth_per_volume_m / total
+            volume = work / u
+            c = volume * depth_per_volume / total
             alpha *= 1.0 - c
             beta = beta * (1.0 - c) + c * reach
-            depth_sum += volume * self.depth_per_volume_m
-            self.removed_volume_m3 += volume
-            self._wear(work)
-            omega[k], power[k], fn_out[k] = self.omega, pw, fn
+            depth_sum += volume * depth_per_volume
+            removed += volume
+            # wear: as _wear()
+            work_total += work
+            sharpness *= exp(-work / wear_work)
+            omega[k], power[k], fn_out[k] = w, pw, fn
             ft_out[k - 1] = ft
-        else:
-            # Cells only deepen during the period, so if the deepest one is still reached at
-            # the end, every cell was in contact at every sub-step and the result is exact.
-            if alpha * depth_max + beta <= lowest_surface_reach:
-                window *= alpha
-                window += beta
-                self.fn, self.ft, self.power_w, self.in_contact = fn, ft, pw, True
-                return True
-        self.omega, self.sharpness, self.friction_work_j, self.removed_volume_m3 = saved
-        return False
+        # Cells only deepen during the period, so if the deepest one is still reached at
+        # the end, every cell was in contact at every sub-step and the result is exact.
+        if alpha * depth_max + beta > lowest_surface_reach:
+            return False
+        window *= alpha
+        window += beta
+        self.omega, self.sharpness, self.friction_work_j, self.removed_volume_m3 = w, sharpness, work_total, removed
+        self.fn, self.ft, self.power_w, self.in_contact = fn, ft, pw, True
+        return True
 
     # ------------------------------------------------------------------ views
+
+    def share_depth(self) -> np.ndarray:
+        """The depth profile now (m per cell), as an array the process will not write to again.
+
+        Copy-on-write: the next change to the profile first moves the process to a copy, so a
+        snapshot costs nothing while the profile is unchanged (out of contact) and one copy per
+        period while grinding. The caller must not write to the array either.
+        """
+        self._depth_shared = True
+        return self.depth_m
+
+    def _own_depth(self) -> None:
+        self.depth_m = self.depth_m.copy()
+        self._depth_shared = False
 
     @property
     def removed_volume_mm3(self) -> float:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -106,11 +106,7 @@ class RobotSimRunner:
     # ------------------------------------------------------------------ helpers
 
     def _publish(self, obs: Observation, wall_t: float | None = None) -> None:
-        msgs = obs.messages()
-        if wall_t is not None:  # real time: stamp with monotonic wall time
-            chunk_s = obs.audio.samples.size / obs.audio.sample_rate_hz
-            msgs = tuple(replace(m, t=max(0.0, wall_t - chunk_s)) if i == 0 else replace(m, t=wall_t)
-                         for i, m in enumerate(msgs))
+        msgs = obs.messages(wall_t)  # real time (wall_t given): stamped with monotonic wall time
         for pub, msg in zip(self._pubs, msgs):
             pub.put(msg)
 

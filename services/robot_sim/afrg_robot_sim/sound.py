@@ -45,12 +45,20 @@ Gaussian (spectrally identical; the filters make it Gaussian-looking); fixed-fre
 (torque ripple, machine lines) loop a table holding a whole number of cycles, which is exact for
 100 Hz at 96 kHz and otherwise moves a line by < 0.005 %.
 
-Speed. Everything is vectorised; the state-independent parts (ambient, ripple, white noise) are
-produced one block at a time and sliced; all filters are second-order sections designed once.
-scipy's public ``sosfilt`` costs ~100 us per call on this machine in argument handling alone, so
-the compiled kernel behind it (``scipy.signal._sosfilt._sosfilt``) is called directly when it is
-present and agrees with ``sosfilt`` on a test signal at import; otherwise ``sosfilt`` with
-``zi`` is used. :func:`bench_render` measures the cost per chunk.
+Speed. At 960 samples a chunk numpy's per-call overhead (~1-3 us) outweighs the arithmetic, so
+a chunk is a fixed, small number of array operations (~20). The state-independent parts
+(ambient, ripple, white noise) are produced one block at a time and sliced; the machine lines
+are summed into one loop table when they share a short common period. Per (knots, samples)
+layout the interpolation is precomputed as fixed bases, so the table position (start plus the
+exact integral of the piecewise-linear speed), the rotation amplitude and the grinding
+amplitude are one matrix-vector product each (:class:`_Layout`; very long chunks with many
+knots evaluate the per-interval polynomials instead; both give the same signal). All filters
+are second-order sections designed once; the two IIR cascades (7 sections a sample in all)
+are the largest single cost. scipy's public ``sosfilt`` costs ~100 us per call on this machine
+in argument handling alone, so the compiled kernel behind it
+(``scipy.signal._sosfilt._sosfilt``) is called directly when it is present and agrees with
+``sosfilt`` on a test signal at import; otherwise ``sosfilt`` with ``zi`` is used; likewise
+numpy's ``clip`` ufunc. :func:`bench_render` measures the cost per chunk.
 """
 
 from __future__ import annotations
@@ -223,6 +231,25 @@ def _load_sos_kernel() -> Callable | None:
 _SOS_KERNEL = _load_sos_kernel()
 
 
+def _load_clip_ufunc() -> Callable | None:
+    """numpy's ``clip`` ufunc (``np.clip`` minus ~4 us of Python wrapper), if present and equal
+    to ``np.minimum(np.maximum(x, lo), hi)``."""
+    clip = getattr(getattr(np, "_core", None), "umath", None)
+    clip = getattr(clip, "clip", None)
+    if not isinstance(clip, np.ufunc):  # pragma: no cover - depends on the numpy version
+        return None
+    x = np.array([-5.0, -2.5, 0.0, 1.5, 2.5, 7.0])
+    try:
+        y = x.copy()
+        clip(y, -2.0, 2.0, out=y)
+    except Exception:  # pragma: no cover
+        return None
+    return clip if np.array_equal(y, np.minimum(np.maximum(x, -2.0), 2.0)) else None
+
+
+_CLIP = _load_clip_ufunc()
+
+
 class SosFilter:
     """A cascade of second-order sections whose state carries over between calls.
 
@@ -326,7 +353,9 @@ def _white_block(bits: np.random.PCG64, n: int, rms: float) -> np.ndarray:
     the distribution Gaussian-looking anyway.
     """
     words = bits.random_raw((n + 3) // 4)
-    return words.view(np.int16)[:n].astype(np.float64) * (rms / _INT16_STD)
+    out = words.view(np.int16)[:n].astype(np.float64)
+    out *= rms / _INT16_STD  # in place: no temporary block
+    return out
 
 
 class _BlockStream:
@@ -384,6 +413,29 @@ def _loop_length(freq_hz: float, fs: float, min_s: float = 0.1) -> tuple[int, in
     return int(cycles[best]), int(round(samples[best]))
 
 
+#: Longest common period (samples) up to which periodic lines are summed into one loop table.
+MAX_SUMMED_LOOP_SAMPLES = 1 << 18
+
+
+def _summed_loops(periods: list[np.ndarray], reach: int) -> list[_LoopTable]:
+    """Loop tables serving the sum of the periodic signals ``periods`` (one period each).
+
+    When their common period (the least common multiple of the loop lengths) is at most
+    :data:`MAX_SUMMED_LOOP_SAMPLES` (the default machine lines: 150, 300, 415, 535 and 1180 Hz
+    at 96 kHz share 19200 samples) one table holds their sum, so a block costs one addition
+    instead of one per line; otherwise one table per line.
+    """
+    if not periods:
+        return []
+    common = math.lcm(*(p.size for p in periods))
+    if len(periods) == 1 or common > MAX_SUMMED_LOOP_SAMPLES:
+        return [_LoopTable(p, reach=reach) for p in periods]
+    total = np.zeros(common)
+    for p in periods:  # in the configured order
+        total += np.tile(p, common // p.size)
+    return [_LoopTable(total, reach=reach)]
+
+
 def _sine_loop(freq_hz: float, amplitude: float, phase_rad: float, fs: float,
                offset: float = 0.0) -> np.ndarray:
     """One loop of ``offset + amplitude * sin(2 pi f t + phase)`` (see :func:`_loop_length`)."""
@@ -397,11 +449,95 @@ def _sine_loop(freq_hz: float, amplitude: float, phase_rad: float, fs: float,
 # The microphone
 
 
-def _knots(name: str, values: Any) -> np.ndarray:
+def _knots(name: str, values: Any) -> list:
+    """The knot values as a list of numbers (checked for finiteness by the caller)."""
+    if type(values) is list:  # the cell's own buffers: no array round trip
+        if len(values) < 2:
+            raise ValueError(f"{name} must hold K >= 2 knots, got {len(values)}")
+        return values
     arr = np.asarray(values, dtype=np.float64)
     if arr.ndim != 1 or arr.shape[0] < 2:
         raise ValueError(f"{name} must be a 1-D array of K >= 2 knots, got shape {arr.shape}")
-    return arr
+    return arr.tolist()
+
+
+#: Largest knots x samples for which a chunk's interpolation bases are kept as dense matrices.
+MAX_DENSE_BASIS_ITEMS = 1 << 18
+
+
+class _Layout:
+    """How a chunk of ``n`` samples sits on ``k`` evenly spaced knots.
+
+    Sample ``j`` (1..n) lies ``since_j`` samples into knot interval ``seg_j`` (of ``seg_len``
+    samples). Linear interpolation of knot values ``v`` is ``v @ hat``; the wave-table
+    position, start plus the exact integral of the linearly interpolated speed, is
+    ``[start, w_0 .. w_{k-1}] @ ramp``. Both bases are fixed per layout, so a chunk costs one
+    matrix-vector product per quantity instead of a dozen array operations. Past
+    :data:`MAX_DENSE_BASIS_ITEMS` the bases would be large; then :meth:`by_interval` evaluates
+    the per-interval polynomials sample by sample instead.
+    """
+
+    def __init__(self, k: int, n: int, to_points: float, dense: bool) -> None:
+        self.k, self.n, self.dense = k, n, dense
+        j = np.arange(1, n + 1, dtype=float)
+        self.seg_len = seg_len = n / (k - 1)  # samples per knot interval
+        seg = np.minimum(np.floor(j / seg_len).astype(np.intp), k - 2)
+        since = j - seg * seg_len
+        self.counts = np.bincount(seg, minlength=k - 1)
+        self.since = since
+        self.to_points = to_points
+        if dense:
+            cols = np.arange(n)
+            frac = since / seg_len
+            hat = np.zeros((k, n))
+            hat[seg, cols] = 1.0 - frac
+            hat[seg + 1, cols] = frac
+            ramp = np.zeros((k + 1, n))
+            ramp[0] = 1.0  # times the start position
+            # full intervals before the sample's: trapezoids of 0.5 * seg_len per end knot
+            for i in range(k - 1):
+                done = seg > i
+                ramp[1 + i, done] += 0.5 * seg_len
+                ramp[2 + i, done] += 0.5 * seg_len
+            half_sq = since * since / (2.0 * seg_len)
+            ramp[1 + seg, cols] += since - half_sq
+            ramp[2 + seg, cols] += half_sq
+            ramp[1:] *= to_points
+            self.hat, self.ramp = hat, ramp
+            self.pos, self.a, self.g = np.empty(n), np.empty(n), np.empty(n)  # scratch
+
+    def by_interval(self, start: float, omega: list, amp: list, grind: list,
+                    grinding: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Table position, amplitude and grinding amplitude per sample, from the polynomial of
+        each knot interval in the samples since its first knot."""
+        k, seg_len, to_points = self.k, self.seg_len, self.to_points
+        integral = 0.0  # of omega since the chunk start, rad/s * samples
+        coef = [[], [], [], [], [], [], []]
+        for i in range(k - 1):
+            w0, w1 = omega[i], omega[i + 1]
+            coef[0].append(start + integral * to_points)
+            coef[1].append(w0 * to_points)
+            coef[2].append((w1 - w0) / (2.0 * seg_len) * to_points)
+            coef[3].append(amp[i])
+            coef[4].append((amp[i + 1] - amp[i]) / seg_len)
+            coef[5].append(grind[i])
+            coef[6].append((grind[i + 1] - grind[i]) / seg_len)
+            integral += 0.5 * (w0 + w1) * seg_len
+        c = np.array(coef)
+        if k > 2:  # per sample (the intervals are consecutive runs); K == 2 broadcasts
+            c = np.repeat(c, self.counts, axis=1)
+        since = self.since
+        pos = c[2] * since
+        pos += c[1]
+        pos *= since
+        pos += c[0]
+        a = c[4] * since
+        a += c[3]
+        g = None
+        if grinding:
+            g = c[6] * since
+            g += c[5]
+        return pos, a, g
 
 
 class ContactMicrophone:
@@ -447,7 +583,7 @@ class ContactMicrophone:
         self._to_points = WAVE_TABLE_POINTS / (2.0 * math.pi * self._fs)  # (rad/s * samples) -> points
         self._to_turns = 1.0 / (2.0 * math.pi * self._fs)
         self._harmonics = np.arange(1, len(s.harmonic_relative_amplitudes) + 1)
-        self._cache: dict[tuple[int, int], tuple] = {}
+        self._cache: dict[tuple[int, int], _Layout] = {}
         self.reset()
 
     # ---------------------------------------------------------------- state
@@ -489,8 +625,9 @@ class ContactMicrophone:
         rms = s.ambient_v_rms
         colour = SosFilter(self._ambient_sos)
         line_amps = rms * math.sqrt(2.0) * 10.0 ** (np.asarray(s.ambient_line_levels_db) / 20.0)
-        lines = [_LoopTable(_sine_loop(f, amp, ph, self._fs), reach=n)
-                 for f, amp, ph in zip(s.ambient_line_frequencies_hz, line_amps, line_phases)]
+        lines = _summed_loops([_sine_loop(f, amp, ph, self._fs)
+                               for f, amp, ph in zip(s.ambient_line_frequencies_hz, line_amps, line_phases)],
+                              reach=n)
         impacts_per_block = s.impulse_rate_hz * n / self._fs
         impact_peak = rms * 10.0 ** (s.impulse_level_db / 20.0)
         burst_len = max(1, int(math.ceil(9.0 * s.impulse_decay_s * self._fs)))  # down to 1e-4
@@ -524,22 +661,23 @@ class ContactMicrophone:
 
     # ---------------------------------------------------------------- rendering
 
-    def _layout(self, k: int, n: int) -> tuple[np.ndarray, np.ndarray, float]:
-        """(samples in each knot interval, samples since the interval's first knot, interval
-        length), cached per (knots, samples)."""
+    def _layout(self, k: int, n: int) -> "_Layout":
+        """The interpolation bases of a chunk of ``n`` samples with ``k`` knots, cached."""
         key = (k, n)
         hit = self._cache.get(key)
         if hit is not None:
             return hit
-        j = np.arange(1, n + 1, dtype=float)
-        seg_len = n / (k - 1)  # samples per knot interval
-        seg = np.minimum(np.floor(j / seg_len).astype(np.intp), k - 2)
-        since = j - seg * seg_len
-        layout = (np.bincount(seg, minlength=k - 1), since, seg_len)
+        layout = _Layout(k, n, self._to_points, dense=k * n <= MAX_DENSE_BASIS_ITEMS)
         if len(self._cache) > 16:
             self._cache.clear()
         self._cache[key] = layout
         return layout
+
+    def _table_lookup(self, pos: np.ndarray) -> np.ndarray:
+        """The harmonic waveform at table positions ``pos`` (>= 0; wrapped to one turn)."""
+        idx = pos.astype(np.intp)
+        np.bitwise_and(idx, WAVE_TABLE_POINTS - 1, out=idx)
+        return self._wave.take(idx)
 
     def render(self, omega_rad_s: np.ndarray, grinding_power_w: np.ndarray,
                normal_force_n: np.ndarray, n_samples: int) -> np.ndarray:
@@ -547,7 +685,7 @@ class ContactMicrophone:
 
         Parameters
         ----------
-        omega_rad_s, grinding_power_w, normal_force_n : (K,) arrays, K >= 2
+        omega_rad_s, grinding_power_w, normal_force_n : (K,) arrays or lists of numbers, K >= 2
             Tool speed, grinding power F_t * v_r and normal force at K evenly spaced instants
             spanning the chunk, its start (the previous chunk's end) and its end included.
             The sign of the speed is ignored (the sound does not depend on the direction of
@@ -564,85 +702,89 @@ class ContactMicrophone:
         ValueError
             On arrays of different or too short length, non-finite values, or n_samples < 1.
         """
-        omega = _knots("omega_rad_s", omega_rad_s).tolist()
-        power = _knots("grinding_power_w", grinding_power_w).tolist()
-        force = _knots("normal_force_n", normal_force_n).tolist()
+        omega = _knots("omega_rad_s", omega_rad_s)
+        power = _knots("grinding_power_w", grinding_power_w)
+        force = _knots("normal_force_n", normal_force_n)
         k = len(omega)
         if len(power) != k or len(force) != k:
             raise ValueError("omega_rad_s, grinding_power_w and normal_force_n must have the same "
                              f"length, got {k}, {len(power)}, {len(force)}")
-        if not all(map(math.isfinite, omega + power + force)):
+        try:
+            finite = all(map(math.isfinite, omega + power + force))
+        except TypeError:
+            raise ValueError("omega_rad_s, grinding_power_w and normal_force_n must be numbers") from None
+        if not finite:
             raise ValueError("omega_rad_s, grinding_power_w and normal_force_n must be finite")
-        if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
+        if type(n_samples) is not int and (isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer))):
             raise ValueError(f"n_samples = {n_samples!r} must be a positive integer")
         n = int(n_samples)
-        counts, since, seg_len = self._layout(k, n)
+        if n < 1:
+            raise ValueError(f"n_samples = {n_samples!r} must be a positive integer")
+        lay = self._layout(k, n)
 
-        # Per knot interval (plain floats: K is small), the polynomial in t = samples since the
-        # interval's first knot of: the table position (start + exact integral of the linearly
-        # interpolated speed), the rotation amplitude and the grinding-noise amplitude.
-        omega = [abs(w) for w in omega]
-        amp = [self._rotation_amplitude(w, f) for w, f in zip(omega, force)]
-        grind = [self._grind_v_per_sqrt_w * math.sqrt(max(p, 0.0)) for p in power]
-        to_points = self._to_points
+        # Knot values (plain floats: K is small): speed; fundamental amplitude = rotor imbalance
+        # (centrifugal, ~omega^2) plus disc run-out against the work, which saturates once the
+        # contact force exceeds the run-out force; grinding-noise amplitude ~ sqrt(power).
+        imbalance, runout, runout_force = self._imbalance_v_per_rad2, self._runout_v, self._runout_force_n
+        gv = self._grind_v_per_sqrt_w
+        expm1, sqrt = math.expm1, math.sqrt
+        speed, amp, grind = [], [], []
+        for w, p, f in zip(omega, power, force):  # one pass over the knots
+            w = abs(w)
+            speed.append(w)
+            amp.append(imbalance * w * w + runout * -expm1(-(f if f > 0.0 else 0.0) / runout_force))
+            grind.append(gv * sqrt(p) if p > 0.0 else 0.0)
+        omega = speed
         start = self._turns * WAVE_TABLE_POINTS + 0.5  # + 0.5: round to the nearest point
-        integral = 0.0  # of omega since the chunk start, rad/s * samples
-        coef = [[], [], [], [], [], [], []]
-        for i in range(k - 1):
-            w0, w1 = omega[i], omega[i + 1]
-            coef[0].append(start + integral * to_points)
-            coef[1].append(w0 * to_points)
-            coef[2].append((w1 - w0) / (2.0 * seg_len) * to_points)
-            coef[3].append(amp[i])
-            coef[4].append((amp[i + 1] - amp[i]) / seg_len)
-            coef[5].append(grind[i])
-            coef[6].append((grind[i + 1] - grind[i]) / seg_len)
+        # the phase carried to the next chunk: exact integral of the piecewise-linear speed
+        seg_len = lay.seg_len
+        integral = 0.0  # rad/s * samples
+        w0 = omega[0]
+        for w1 in omega[1:]:
             integral += 0.5 * (w0 + w1) * seg_len
+            w0 = w1
         end_turns = self._turns + integral * self._to_turns
         self._turns = end_turns - math.floor(end_turns)
-        c = np.array(coef)
-        if k > 2:  # per sample (the intervals are consecutive runs); K == 2 broadcasts
-            c = np.repeat(c, counts, axis=1)
-
-        pos = c[2] * since
-        pos += c[1]
-        pos *= since
-        pos += c[0]
-        a = c[4] * since
-        a += c[3]
-        grinding = k > 2 or coef[5][0] != 0.0 or coef[6][0] != 0.0
-        if grinding:
-            g = c[6] * since
-            g += c[5]
+        grinding = any(grind)
 
         # rotation harmonics from the one-turn table (phase quantised to 1/65536 turn: the error
         # is broadband at about -87 dB re the fundamental, far below the ADC noise floor)
-        idx = pos.astype(np.intp)
-        np.bitwise_and(idx, WAVE_TABLE_POINTS - 1, out=idx)
-        x = self._wave.take(idx)
-        x *= a
-        x *= self._ripple.take(n)
-        noise = self._grind_noise.take(n)  # always advanced: the stream stays aligned with time
-        if grinding:
-            g *= noise
-            x += g
+        if lay.dense:
+            # table position and amplitudes: knot values times the layout's fixed bases
+            pos, a, g = lay.pos, lay.a, lay.g
+            coef = np.array([start, *omega, *amp, *grind])  # one array for the three products
+            np.dot(coef[:k + 1], lay.ramp, out=pos)
+            np.dot(coef[k + 1:2 * k + 1], lay.hat, out=a)
+            x = self._table_lookup(pos)
+            x *= a
+            x *= self._ripple.take(n)
+            noise = self._grind_noise.take(n)  # always advanced: the stream stays aligned with time
+            if grinding:
+                np.dot(coef[2 * k + 1:], lay.hat, out=g)
+                g *= noise
+                x += g
+        else:
+            pos, a, g = lay.by_interval(start, omega, amp, grind, grinding)
+            x = self._table_lookup(pos)
+            x *= a
+            x *= self._ripple.take(n)
+            noise = self._grind_noise.take(n)  # always advanced: the stream stays aligned with time
+            if grinding:
+                g *= noise
+                x += g
         if self._ambient is not None:
             x += self._ambient.take(n)
 
         # structure, piezo, high-pass, gain -> ADC codes; quantise and clip
         self._chain.process_inplace(x)
         np.rint(x, out=x)
-        np.minimum(x, self._code_max, out=x)
-        np.maximum(x, self._code_min, out=x)
-        out = np.empty(n, dtype=np.float32)
-        np.multiply(x, self._volts_per_code, out=out)  # codes * 2^-(bits-1): exact in float32
-        return out
-
-    def _rotation_amplitude(self, omega: float, force: float) -> float:
-        """Fundamental amplitude: rotor imbalance (centrifugal, ~omega^2) plus disc run-out
-        against the work, which saturates once the contact force exceeds the run-out force."""
-        engaged = -math.expm1(-max(force, 0.0) / self._runout_force_n)
-        return self._imbalance_v_per_rad2 * omega * omega + self._runout_v * engaged
+        if _CLIP is not None:
+            _CLIP(x, self._code_min, self._code_max, out=x)
+        else:  # pragma: no cover - depends on the numpy version
+            np.minimum(x, self._code_max, out=x)
+            np.maximum(x, self._code_min, out=x)
+        x *= self._volts_per_code  # codes * 2^-(bits-1): exact, and exact in float32
+        return x.astype(np.float32)  # (a same-type multiply then a cast beats a casting multiply)
 
 
 # --------------------------------------------------------------------------------------------
