@@ -378,3 +378,22 @@ def test_ft_sensor_offers_of_a_period_equal_offers_one_by_one(sensor_hz, substep
         assert batch.reading_t == single.reading_t and batch._sample == single._sample
         unit = (0.0, 0.0, 1.0, 0.1, 0.0, 0.0)
         assert batch.read(unit, unit) == single.read(unit, unit)
+
+
+def test_observation_values_are_what_its_messages_carry():
+    from afrg_robot_sim.cell import Scenario, SimulatedCell
+    from afrg_robot_sim.drive import FixedPointDriver
+
+    cell = SimulatedCell(Scenario(seed=3))
+    obs = FixedPointDriver(cell, target_force_n=3.0).run(3.0)
+    v = obs.values()
+    rs, w, a, tr = obs.robot_state, obs.wrench, obs.audio, obs.truth
+    for got, want in ((v["q"], rs.q_rad), (v["dq"], rs.dq_rad_s), (v["tcp"], rs.tcp_pos_m),
+                      (v["quat"], rs.tcp_quat_wxyz), (v["force"], w.force_n), (v["torque"], w.torque_nm),
+                      (v["samples"], a.samples)):
+        np.testing.assert_array_equal(got, want)
+    assert (v["normal_force"], v["audio_t"], v["fs"], v["start_sample"]) == (
+        w.normal_force_n, a.t, a.sample_rate_hz, a.start_sample)
+    assert v["truth"] == {"fn_true_n": tr.fn_true_n, "ft_true_n": tr.ft_true_n, "tool_speed_rad_s": tr.tool_speed_rad_s,
+                          "mu": tr.mu, "sharpness": tr.sharpness, "in_contact": tr.in_contact}
+    assert tr.in_contact and v["truth"]["fn_true_n"] > 1.0

@@ -94,6 +94,22 @@ class Observation:
             removed_volume_mm3=removed_mm3, depth_x0_m=x0, depth_dx_m=dx,
             depth_mm=(self._depth_m * 1e3).astype(np.float32))
 
+    def values(self) -> dict:
+        """The tick's values as arrays and floats, no message built (nor validated): for an
+        in-process consumer that records every tick (``afrg dataset collect``), where building
+        the four messages would cost a third of the time."""
+        q, dq, tcp, xmat = self._state
+        quat = np.empty(4)
+        mujoco.mju_mat2Quat(quat, np.array(xmat))
+        reading, normal_force = self._ft
+        audio_t, fs, start_sample, samples = self._sound
+        omega, mu, sharpness, fn, ft, in_contact = self._process[:6]
+        return {"q": np.array(q), "dq": np.array(dq), "tcp": np.array(tcp), "quat": quat,
+                "force": np.array(reading[:3]), "torque": np.array(reading[3:]), "normal_force": normal_force,
+                "audio_t": audio_t, "fs": fs, "start_sample": start_sample, "samples": samples,
+                "truth": {"fn_true_n": fn, "ft_true_n": ft, "tool_speed_rad_s": omega, "mu": mu,
+                          "sharpness": sharpness, "in_contact": in_contact}}
+
     @property
     def robot_state(self) -> RobotState:
         if self._robot_state is None:

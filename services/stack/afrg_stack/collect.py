@@ -184,20 +184,8 @@ def controller_settings(settings: CollectSettings, base=None):
 
 
 def _tick_fields(obs) -> dict:
-    """The values of one observation the recorder and the controller need.
-
-    Reads the simulator's raw per-tick values when it exposes them (building and validating the
-    four messages costs ~0.4 ms per tick, a third of the collection time); else the messages.
-    """
-    raw = getattr(obs, "_raw", None)
-    if raw is not None:
-        return raw
-    rs, w, a, tr = obs.robot_state, obs.wrench, obs.audio, obs.truth
-    return {"q": rs.q_rad, "dq": rs.dq_rad_s, "tcp": rs.tcp_pos_m, "quat": rs.tcp_quat_wxyz,
-            "force": w.force_n, "torque": w.torque_nm, "normal_force": w.normal_force_n,
-            "audio_t": a.t, "fs": a.sample_rate_hz, "start_sample": a.start_sample, "samples": a.samples,
-            "truth": {"fn_true_n": tr.fn_true_n, "ft_true_n": tr.ft_true_n, "tool_speed_rad_s": tr.tool_speed_rad_s,
-                      "mu": tr.mu, "sharpness": tr.sharpness, "in_contact": tr.in_contact}}
+    """The values of one observation the recorder and the controller need (no messages built)."""
+    return obs.values()
 
 
 def _record_tick(writer, obs, r: dict) -> None:
