@@ -16,13 +16,14 @@ Tick ``i`` is at ``t = i / f_c``; its audio chunk holds the samples ``[S(i-1), S
 from __future__ import annotations
 
 import math
+from typing import Iterator
 
 import mujoco
 import numpy as np
 
 from afrg_shared import cell as shared_cell
 from afrg_shared.cell import SURFACE_NORMAL, tcp_in_flange
-from afrg_shared.messages import MAX_FORCE_N, AudioChunk, ProcessTruth, RobotState, Wrench
+from afrg_shared.messages import MAX_FORCE_N, AudioChunk, Message, ProcessTruth, RobotState, Wrench
 
 from .ft_sensor import FtSensor
 from .model import CellModel, build_cell_model
@@ -142,11 +143,22 @@ class Observation:
         ``stamp_s - duration`` (not below 0); without it they are the cached ones, stamped with
         simulation time.
         """
+        return tuple(self.iter_messages(stamp_s))
+
+    def iter_messages(self, stamp_s: float | None = None) -> Iterator[Message]:
+        """:meth:`messages` one at a time, each built when it is reached: a publisher sends the
+        audio chunk (the head of the lock-step chain) before the other three are built."""
         if stamp_s is None:
-            return self.audio, self.wrench, self.truth, self.robot_state
+            yield self.audio
+            yield self.wrench
+            yield self.truth
+            yield self.robot_state
+            return
         _, fs, _, samples = self._sound
-        return (self._make_audio(max(0.0, stamp_s - samples.size / fs)), self._make_wrench(stamp_s),
-                self._make_truth(stamp_s), self._make_robot_state(stamp_s))
+        yield self._make_audio(max(0.0, stamp_s - samples.size / fs))
+        yield self._make_wrench(stamp_s)
+        yield self._make_truth(stamp_s)
+        yield self._make_robot_state(stamp_s)
 
 
 class CommandError(ValueError):

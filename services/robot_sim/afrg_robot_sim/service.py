@@ -106,8 +106,9 @@ class RobotSimRunner:
     # ------------------------------------------------------------------ helpers
 
     def _publish(self, obs: Observation, wall_t: float | None = None) -> None:
-        msgs = obs.messages(wall_t)  # real time (wall_t given): stamped with monotonic wall time
-        for pub, msg in zip(self._pubs, msgs):
+        # real time (wall_t given): stamped with monotonic wall time; each message is built
+        # when its turn comes, so the audio chunk leaves before the other three are built
+        for pub, msg in zip(self._pubs, obs.iter_messages(wall_t)):
             pub.put(msg)
 
     def _command_vector(self, cmd: JointCommand | None) -> np.ndarray:
