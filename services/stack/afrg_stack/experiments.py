@@ -184,6 +184,17 @@ PLANS = {"force-estimation": plan_force_estimation, "force-control": plan_force_
 # ============================================================================ analysis helpers
 
 
+def _shown_path(path: str | None) -> str | None:
+    """``path`` relative to the working directory when inside it: reports committed to the
+    repository must not carry one machine's absolute paths."""
+    if not path:
+        return path
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
 def in_windows(t: np.ndarray, windows: Sequence[PassWindow]) -> np.ndarray:
     mask = np.zeros(t.shape, dtype=bool)
     for w in windows:
@@ -736,7 +747,7 @@ def run_experiment(name: str, out: Path, cfg: ExperimentConfig, *, seed: int, mo
     section_name = name.replace("-", "_")
     metrics.update({
         "experiment": name, "backend": "in-process" if in_process else "stack (services over Zenoh, lock-step)",
-        "seed": seed, "model": model, "model_sha256": _sha256(model), "command": command, "wall_s": wall,
+        "seed": seed, "model": _shown_path(model), "model_sha256": _sha256(model), "command": command, "wall_s": wall,
         "sim_s": float(sum(r.t_s[-1] - r.t_s[0] for r in records if r.t_s.size)),
         "runs": [{"name": r.spec.name, "seed": r.spec.seed, "feedback": r.spec.feedback, "wall_s": r.wall_s,
                   "start_ticks": r.start_ticks, **r.extra} for r in records],
