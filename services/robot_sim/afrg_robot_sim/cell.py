@@ -69,12 +69,15 @@ class Observation:
         self._depth_m = depth_m  # not written to again (GrindingProcess.share_depth)
         self._robot_state = self._wrench = self._audio = self._truth = None
 
-    def _make_robot_state(self, t: float) -> RobotState:
-        q, dq, tcp, xmat = self._state
+    def _tcp_quat(self) -> np.ndarray:
         quat = np.empty(4)
-        mujoco.mju_mat2Quat(quat, np.array(xmat))
+        mujoco.mju_mat2Quat(quat, np.array(self._state[3]))
+        return quat
+
+    def _make_robot_state(self, t: float) -> RobotState:
+        q, dq, tcp, _ = self._state
         return RobotState(seq=self.tick, t=t, tick=self.tick, q_rad=np.array(q), dq_rad_s=np.array(dq),
-                          tcp_pos_m=np.array(tcp), tcp_quat_wxyz=quat)
+                          tcp_pos_m=np.array(tcp), tcp_quat_wxyz=self._tcp_quat())
 
     def _make_wrench(self, t: float) -> Wrench:
         reading, normal_force = self._ft
@@ -99,13 +102,11 @@ class Observation:
         """The tick's values as arrays and floats, no message built (nor validated): for an
         in-process consumer that records every tick (``afrg dataset collect``), where building
         the four messages would cost a third of the time."""
-        q, dq, tcp, xmat = self._state
-        quat = np.empty(4)
-        mujoco.mju_mat2Quat(quat, np.array(xmat))
+        q, dq, tcp, _ = self._state
         reading, normal_force = self._ft
         audio_t, fs, start_sample, samples = self._sound
         omega, mu, sharpness, fn, ft, in_contact = self._process[:6]
-        return {"q": np.array(q), "dq": np.array(dq), "tcp": np.array(tcp), "quat": quat,
+        return {"q": np.array(q), "dq": np.array(dq), "tcp": np.array(tcp), "quat": self._tcp_quat(),
                 "force": np.array(reading[:3]), "torque": np.array(reading[3:]), "normal_force": normal_force,
                 "audio_t": audio_t, "fs": fs, "start_sample": start_sample, "samples": samples,
                 "truth": {"fn_true_n": fn, "ft_true_n": ft, "tool_speed_rad_s": omega, "mu": mu,

@@ -22,7 +22,7 @@ from afrg_shared.bench import format_table, percentiles, report
 from afrg_shared.config import ZenohSettings
 from afrg_shared.keys import CellKeys
 from afrg_shared.messages import JobRequest
-from afrg_shared.procs import ManagedProcess, free_port
+from afrg_shared.procs import ManagedProcess, free_port, wait_for
 from afrg_shared.runtime import query_stats
 from afrg_shared.session import open_session
 
@@ -40,11 +40,16 @@ def _start_stack(opts: UpOptions, logs: Path, services=LOOP_SERVICES):
         services = [s for s in services if s not in skipped_services(opts)]
         procs += [ManagedProcess(s, service_argv(s, opts, endpoint), log_dir=logs) for s in services]
         session = open_session(ZenohSettings(connect=[endpoint]))
-        wait_for_services(session, CellKeys(opts.cell), services, procs, 180.0)
+        keys = CellKeys(opts.cell)
+        wait_for_services(session, keys, services, procs, 180.0)
+        # the figures read robot_sim's tick counter: wait until its stats carry it
+        if "robot_sim" in services and not wait_for(
+                lambda: "ticks" in (query_stats(session, keys, "robot_sim", 0.5) or {}), 60.0, 0.2):
+            raise RuntimeError("robot_sim's stats never reported its tick counter")
     except BaseException:
         stop_all(procs, session)
         raise
-    return procs, session, CellKeys(opts.cell)
+    return procs, session, keys
 
 
 def lockstep(seconds: float, feedback: str, logs: Path) -> dict:

@@ -375,7 +375,7 @@ def analyze_force_control(records: list[RunRecord], cfg: ExperimentConfig) -> di
             have = np.isfinite(rec.measured_n)
             step = force_metrics(rec.t_s[have], rec.measured_n[have], job.target_force_n, settle_s=settle,
                                  start_s=w.contact_s, end_s=w.end_s,
-                                 transient_start_s=w.approach_s if math.isfinite(w.approach_s) else None)
+                                 transient_start_s=w.approach_s)
             row.update({k: step[k] for k in ("steady_state_error_n", "force_std_n", "rise_time_s", "overshoot_pct",
                                              "mean_force_n", "max_force_n", "window_s")})
             # the same figures with a longer settle: a slower rise (acoustic) otherwise counts in the std

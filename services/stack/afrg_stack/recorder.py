@@ -99,7 +99,7 @@ class PassWindow:
     grind_s: float
     end_s: float  # start of the retract (or the job's end)
     state: str  # the job's final state
-    approach_s: float = math.nan  # start of the approach to this pass's contact
+    approach_s: float  # start of the approach to this pass's contact (its contact if none was seen)
 
 
 def metrics_settle_s() -> float:
@@ -123,7 +123,8 @@ def pass_windows(statuses: Sequence[JobStatus], job_id: str) -> list[PassWindow]
         if s.state == "approach" and prev != "approach":
             approach = s.t
         if s.state == "contact" and prev != "contact":
-            cur = {"label": s.reason, "contact": s.t, "grind": math.nan, "approach": approach}
+            cur = {"label": s.reason, "contact": s.t, "grind": math.nan,
+                   "approach": approach if math.isfinite(approach) else s.t}
         elif s.state == "grind" and cur is not None and math.isnan(cur["grind"]):
             cur["grind"] = s.t
         elif s.state in ("retract", "done", "failed", "stopped") and cur is not None:
@@ -131,10 +132,6 @@ def pass_windows(statuses: Sequence[JobStatus], job_id: str) -> list[PassWindow]
             cur = None
         prev = s.state
     return out
-
-
-def _finite_or(value: float, default: float) -> float:
-    return value if math.isfinite(value) else default
 
 
 def summarize(trace: RunTrace, job_id: str, target_force_n: float, geometry_start_x_m: float,
@@ -153,7 +150,7 @@ def summarize(trace: RunTrace, job_id: str, target_force_n: float, geometry_star
         approach = start
     have = ~np.isnan(measured)
     step = force_metrics(t[have], measured[have], target_force_n, settle_s=metrics_settle_s(),
-                         start_s=start, end_s=end, transient_start_s=_finite_or(approach, start))
+                         start_s=start, end_s=end, transient_start_s=approach)
     in_grind = (t >= start) & (t <= end)
     pairs = in_grind & ~np.isnan(measured) & ~np.isnan(estimate)
     depth_mm = np.array([])
