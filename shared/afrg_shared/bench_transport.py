@@ -7,6 +7,8 @@ by sample, the same payload size goes through a raw bytes ping-pong. Target: rat
 
 Each callback here runs on cold caches (the process slept since the last message), where Python
 work costs several times what a warm ``timeit`` loop shows; that is the cost a service pays too.
+``AFRG_PURE_PYTHON_CODEC=1 afrg bench transport`` measures the generated-Python codec instead
+of the compiled one (both processes inherit the setting).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import zenoh
 from .bench import format_table, percentiles, report
 from .config import ZenohSettings
 from .examples import example_messages
-from .messages import message_types
+from .messages import compiled_codec_enabled, message_types
 from .procs import ManagedProcess, free_port, wait_for
 from .session import open_session
 
@@ -137,10 +139,12 @@ def main(argv: list[str]) -> int:
         [[r["message"], r["payload_bytes"], r["ours_p50_us"], r["ours_p99_us"], r["raw_p50_us"],
           r["raw_p99_us"], r["ratio_p50"], r["ratio_p99"]] for r in rows])
     worst = max(r["ratio_p50"] for r in rows)
+    codec = "compiled" if compiled_codec_enabled() else "generated Python"
     table += (f"\n\nworst ratio p50: {worst:.3f} (target <= 1.2); {rows[0]['samples']} round trips per type and mode"
+              f"\ncodec: {codec}"
               f"\nload average (1/5/15 min): {_load(load_before)} before, {_load(load_after)} after"
               " (other processes on the machine inflate both columns, not evenly)")
-    report("transport", {"one_way_latency_us": rows, "worst_ratio_p50": worst, "target_ratio_p50": 1.2,
+    report("transport", {"one_way_latency_us": rows, "worst_ratio_p50": worst, "target_ratio_p50": 1.2, "codec": codec,
                          "load_average_before": list(load_before), "load_average_after": list(load_after)},
            table, args.json)
     return 0

@@ -21,6 +21,11 @@ How the codec is built (the hot path of every hop in the cell):
   do not accept outright to the reference validators (:func:`_compile_validator`), which define
   the behaviour and word every error. tests/shared/test_codec_differential.py holds the generated
   code to exactly the reference's outcomes.
+- The canonical-layout ``encode``/``decode`` also exist compiled (``_ccodec.c``, built when the
+  package is installed with a C compiler; :func:`compiled_codec_enabled`). They run the same
+  layout from a step table (:func:`_c_program`) and hand anything they do not accept to the
+  generated Python, so they change speed, never outcomes: a hop's codec cost in a freshly woken
+  callback is then a few microseconds instead of tens.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import os
 import struct
 import sys
 import threading
@@ -36,6 +42,11 @@ from typing import Any, Callable, ClassVar, TypeVar
 
 import msgpack
 import numpy as np
+
+try:  # the compiled canonical-layout codec; without a C compiler at install time, Python does it all
+    from . import _ccodec
+except ImportError:  # pragma: no cover - depends on the build
+    _ccodec = None
 
 #: Upper bound on any payload we accept, so a hostile peer cannot make us allocate gigabytes.
 MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
@@ -1003,6 +1014,86 @@ def _template_array_build(src: _Source, i: int, spec: Spec, ns: dict, fail: str)
         src(f"f{i} = f{i}.reshape(({', '.join(f'n{i}_{k}' for k in range(len(want)))},))")
 
 
+_INT64 = (-(1 << 63), (1 << 63) - 1)
+_UINT64 = (0, (1 << 64) - 1)
+
+
+def compiled_codec_enabled() -> bool:
+    """True when message classes encode and decode their canonical layout in compiled code.
+
+    False when ``afrg_shared._ccodec`` was not built (no C compiler at install time) or the
+    environment sets ``AFRG_PURE_PYTHON_CODEC=1``; the generated Python then does the same work.
+    """
+    return _ccodec is not None and os.environ.get("AFRG_PURE_PYTHON_CODEC", "") in ("", "0")
+
+
+def _c_program(cls: type, fields: list[tuple[str, Spec]]) -> tuple | None:
+    """The canonical layout of :func:`_template_ops` as the step table of ``_ccodec``, or None.
+
+    Same bytes, same accepted values; the compiled codec handles 1-D little-endian float32/64
+    arrays only, so a class with any other array keeps the Python codec.
+    """
+    if sys.byteorder != "little":
+        return None
+    n = len(fields) + 2
+    header = bytes([0x80 | n]) if n <= 15 else b"\xde" + struct.pack(">H", n)
+    steps: list[tuple] = [(0, header + _pk("v") + _pk(cls.VERSION) + _pk("kind") + _pk(cls.KIND))]
+    for i, (name, spec) in enumerate(fields):
+        steps.append((0, _pk(name)))
+        kind = spec.kind
+        if kind == "float":
+            lo = -math.inf if spec.lo is None else float(spec.lo)
+            hi = math.inf if spec.hi is None else float(spec.hi)
+            steps += [(0, b"\xcb"), (1, name, lo, hi)]
+        elif kind == "int":
+            signed = spec.lo is None or spec.lo < 0
+            least, most = _INT64 if signed else _UINT64
+            lo = least if spec.lo is None else max(least, spec.lo)
+            hi = most if spec.hi is None else min(most, spec.hi)
+            steps += [(0, b"\xd3" if signed else b"\xcf"), (2 if signed else 3, name, lo, hi)]
+        elif kind == "bool":
+            steps.append((4, name))
+        elif kind == "str":
+            most = 4 * spec.max_len
+            tag, width = (b"\xd9", 1) if most <= 0xFF else (b"\xda", 2) if most <= 0xFFFF else (b"\xdb", 4)
+            choices = None if spec.choices is None else tuple(c for c in spec.choices if len(c) <= spec.max_len)
+            steps += [(0, tag), (5, name, width, spec.max_len, choices)]
+        elif kind == "array":
+            array = _c_array(name, spec)
+            if array is None:
+                return None
+            head, step = array
+            steps += [(8, name, head, step)] if spec.optional else [(0, head), step]
+        elif kind == "float_map" and i == len(fields) - 1:
+            steps.append((9, name))
+        else:
+            return None
+    merged: list[tuple] = []
+    for step in steps:
+        if step[0] == 0 and merged and merged[-1][0] == 0:
+            merged[-1] = (0, merged[-1][1] + step[1])
+        else:
+            merged.append(step)
+    return tuple(merged)
+
+
+def _c_array(name: str, spec: Spec) -> tuple[bytes, tuple] | None:
+    """The header bytes and the step of one array field, as :func:`_template_array_ops` lays it out."""
+    dtype = np.dtype(spec.dtype)
+    if dtype.kind != "f" or dtype.itemsize not in (4, 8) or dtype.byteorder not in "<=" or len(spec.shape) != 1:
+        return None
+    lo = -math.inf if spec.lo is None else float(spec.lo)
+    hi = math.inf if spec.hi is None else float(spec.hi)
+    head = b"\x83" + _pk("dtype") + _pk(dtype.str) + _pk("shape")
+    (count,) = spec.shape
+    if count is None:
+        return head + b"\x91\xce", (7, name, dtype, dtype.itemsize, spec.max_items, lo, hi, _pk("data") + b"\xc6")
+    if count > spec.max_items:
+        return None
+    size = count * dtype.itemsize
+    return head + _pk([count]) + _pk("data") + _bin_header(size), (6, name, dtype, dtype.itemsize, count, lo, hi)
+
+
 def _generate(cls: type) -> dict[str, Callable]:
     """Generate, compile and return the fast paths of one message class.
 
@@ -1117,7 +1208,8 @@ def _generate(cls: type) -> dict[str, Callable]:
     src("")
 
     # -- the canonical layout: one struct per run of fixed-size items
-    if not _template(src, cls, fields, ns):
+    templated = _template(src, cls, fields, ns)
+    if not templated:
         src("decode = decode_map")
         src("encode = encode_map")
 
@@ -1126,6 +1218,10 @@ def _generate(cls: type) -> dict[str, Callable]:
     funcs = {name: ns[name] for name in ("from_map", "decode", "decode_map", "post_init", "to_dict", "encode",
                                          "encode_map")}
     funcs["source"] = text
+    program = _c_program(cls, fields) if _ccodec is not None and templated else None
+    if program is not None:  # the compiled twins of the template; anything they refuse goes to it
+        funcs["c_decode"] = _ccodec.Decoder(cls, program, funcs["decode"], MAX_PAYLOAD_BYTES)
+        funcs["c_encode"] = _ccodec.Encoder(cls, program, funcs["encode"])
     return funcs
 
 
@@ -1149,6 +1245,8 @@ def _installed(gen: dict) -> dict[str, Any]:
     for fn, base in ((encode, Message.encode), (to_dict, Message.to_dict), (post_init, Message.__post_init__),
                      (decode, Message.decode), (from_map, Message._from_map)):
         fn.__doc__ = base.__doc__
+    if "c_decode" in gen and compiled_codec_enabled():
+        encode, decode = gen["c_encode"], gen["c_decode"]
     return {"encode": encode, "to_dict": to_dict, "__post_init__": post_init, "decode": staticmethod(decode),
             "_from_map": staticmethod(from_map)}
 

@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from afrg_shared import messages as m
 from afrg_shared.examples import example_messages
-from afrg_shared.messages import (AudioChunk, JobRequest, MessageError, ProcessTruth, PsdFrame, RobotState,
+from afrg_shared.messages import (AudioChunk, JobRequest, JobStatus, MessageError, ProcessTruth, PsdFrame, RobotState,
                                   decode_any, message_types)
 
 TYPES = message_types()
@@ -42,7 +42,7 @@ def reference_decode(cls, payload):
 def reference_decode_any(payload):
     raw = m._unpack_map(payload)
     kind = raw.get("kind")
-    cls = TYPES.get(kind) if type(kind) is str else None
+    cls = message_types().get(kind) if type(kind) is str else None
     if cls is None:
         raise MessageError(f"unknown message kind {kind!r}")
     return m._reference_from_map(cls, raw)
@@ -87,6 +87,9 @@ def assert_decoders_agree(cls, payload):
     gen = m._generated(cls)
     want = outcome(reference_decode, cls, payload)
     assert outcome(cls.decode, payload) == want
+    assert outcome(gen["decode"], payload) == want  # the generated Python, compiled codec or not
+    if "c_decode" in gen:
+        assert outcome(gen["c_decode"], payload) == want
     assert outcome(gen["decode_map"], payload) == want
     assert outcome(decode_any, payload) == outcome(reference_decode_any, payload)
     return want
@@ -150,6 +153,7 @@ def test_valid_messages_encode_to_the_reference_map_and_decode_identically_on_ev
     gen = m._generated(cls)
     payload = msg.encode()
     assert msgpack.unpackb(payload) == msgpack.unpackb(m._reference_encode(msg)) == m._reference_to_dict(msg)
+    assert gen["encode"](msg) == payload  # the generated Python writes the same bytes as the compiled codec
     assert msg.to_dict() == m._reference_to_dict(msg)
     # what was constructed, with arrays read-only as decoded arrays are
     want = ("ok", cls.__name__, tuple((k, canonical(v)[:-1] + (False,) if isinstance(v, np.ndarray) else canonical(v))
@@ -554,3 +558,89 @@ def test_valid_messages_never_take_the_slow_reference_path(kind, monkeypatch):
     gen["from_map"](msgpack.unpackb(payload))
     gen["decode_map"](gen["encode_map"](copy))
     assert calls == []
+
+
+# -- float32 arrays whose bounds float32 cannot hold exactly ---------------------------------
+
+def _odd_bounds_values():
+    f32 = np.float32
+    tenth = float(f32(0.1))  # 0.10000000149..., just above 0.1
+    below = float(np.nextafter(f32(0.1), f32(0)))
+    third = 1 / 3
+    return {"tenth": [tenth, -tenth, below, -below, 0.0, -0.0, math.nan, math.inf],
+            "huge": [3.4e38, -3.4e38, math.inf, -math.inf, math.nan, 0.0],
+            "third": [third, -third, math.nextafter(third, 1), math.nextafter(-third, -1), math.nan]}
+
+
+def test_float32_bounds_that_float32_cannot_hold_decode_like_the_reference():
+    @dataclasses.dataclass(frozen=True, kw_only=True)
+    class _OddBounds(m.Message):
+        KIND = "test_odd_bounds"
+        tenth: np.ndarray = m.array("<f4", (None,), lo=-0.1, hi=0.1, max_items=64)
+        huge: np.ndarray = m.array("<f4", (2,), lo=None, hi=1e39)
+        third: np.ndarray = m.array("<f8", (None,), lo=-1 / 3, hi=1 / 3, max_items=64)
+
+    try:
+        ok = _OddBounds(seq=1, t=0.0, tenth=np.zeros(3, "<f4"), huge=np.zeros(2, "<f4"), third=np.zeros(2))
+        gen = m._generated(_OddBounds)
+        assert "c_decode" in gen
+        payload = ok.encode()
+        for name, values in _odd_bounds_values().items():
+            arr = getattr(ok, name)
+            for value in values:
+                bad = arr.copy()
+                with np.errstate(over="ignore"):
+                    bad[1] = value
+                patched = payload.replace(arr.tobytes(), bad.tobytes(), 1)
+                assert_decoders_agree(_OddBounds, patched)
+        # the two that decide it: float32(0.1) is above 0.1, the float below it is inside
+        tenth = np.array([np.float32(0.1)], "<f4")
+        assert assert_decoders_agree(_OddBounds, payload.replace(ok.tenth.tobytes(), np.zeros(2, "<f4").tobytes()
+                                                                 + tenth.tobytes(), 1))[0] == "error"
+    finally:
+        m._REGISTRY.pop(_OddBounds.KIND, None)
+
+
+# -- the float map of JobStatus, every spelling ------------------------------------------------
+
+def _job_status_with(metrics_bytes: bytes) -> bytes:
+    """A canonical JobStatus payload whose metrics map is replaced by raw msgpack bytes."""
+    payload = EXAMPLES["job_status"].encode()
+    start = payload.index(msgpack.packb("metrics")) + len(msgpack.packb("metrics"))
+    return payload[:start] + metrics_bytes
+
+
+def _float_map_spellings():
+    pk = msgpack.packb
+    yield pk({})
+    yield pk({"a": 1.0, "b": -2.5})
+    yield from (pk({"k" * n: 1.0}) for n in (31, 32, 128, 129, 255, 256))  # fixstr, str8, str16 keys
+    yield from (pk({"é" * 64: 1.0}), pk({"é" * 65: 1.0}), pk({"é" * 128: 1.0}), pk({"é" * 129: 1.0}))
+    yield from (pk({f"m{i}": float(i) for i in range(n)}) for n in (15, 16, 256, 257))
+    yield from (pk({"a": 1}), pk({"a": True}), pk({"a": None}), pk({"a": "x"}), pk({1: 1.0}), pk({b"a": 1.0}))
+    yield from (pk({"a": math.nan}), pk({"a": math.inf}), pk({"a": -math.inf}))
+    yield pk({"a": 0.5}, use_single_float=True)  # float32 values are floats too
+    yield b"\x82" + pk("a") + pk(1.0) + pk("a") + pk(2.0)  # a duplicate key: the last one wins
+    yield b"\xde\x00\x01" + pk("a") + pk(1.0)  # map16 spelling of a small map
+    yield b"\xdf\x00\x00\x00\x01" + pk("a") + pk(1.0)  # map32
+    yield b"\x81\xda\x00\x01a" + pk(1.0)  # str16 key
+    yield b"\x81\xd9\x01a" + pk(1.0)  # str8 key, short
+    yield pk({"a": 1.0}) + b"\x00"  # trailing byte
+    yield pk({"a": 1.0})[:-1]  # truncated
+    yield b"\x81\xa2\xff\xfe" + pk(1.0)  # a key that is not UTF-8
+    yield b"\x81\xa1a"  # no value
+    yield b""  # no map at all
+    yield pk([1.0])
+
+
+@pytest.mark.parametrize("spelling", list(_float_map_spellings()), ids=lambda b: b[:12].hex())
+def test_every_float_map_spelling_decodes_like_the_reference(spelling):
+    assert_decoders_agree(JobStatus, _job_status_with(spelling))
+
+
+@pytest.mark.parametrize("metrics", [{}, {"x": 1.0}, {"k" * 31: 2.0, "k" * 32: -0.0},
+                                     {f"m{i}": i / 7 for i in range(256)}, {"é" * 128: 1e300}])
+def test_float_maps_encode_to_the_bytes_msgpack_writes(metrics):
+    msg = JobStatus(seq=1, t=0.0, job_id="j", state="grind", metrics=metrics)
+    assert msg.encode() == m._generated(JobStatus)["encode"](msg)
+    assert msgpack.unpackb(msg.encode())["metrics"] == metrics
