@@ -1,7 +1,7 @@
 """Builds the optional compiled codec; everything else is in pyproject.toml.
 
 ``optional=True``: without a C compiler (a slim container image) the package installs without
-it and :mod:`afrg_shared.messages` runs its generated Python codec instead.
+it and :mod:`afrg_shared.codec` runs its generated Python codec instead.
 """
 
 import numpy

@@ -1,15 +1,15 @@
 /* The canonical-layout codec of afrg_shared.messages, compiled.
  *
- * messages.py generates, per message class, a Python encoder/decoder of the class's canonical
+ * codec.py generates, per message class, a Python encoder/decoder of the class's canonical
  * msgpack layout (every number at full width, fields in declaration order). This module runs
- * the same layout from a table of steps ("program") built in messages.py: one C call per
+ * the same layout from a table of steps ("program") built in codec.py: one C call per
  * message instead of a few dozen bytecodes, which is what a callback woken on cold caches pays
  * for. It never decides anything the Python code would not: a payload it does not accept, for
  * any reason, goes to the Python decoder (the "fallback"), which accepts the other valid
  * spellings and raises the MessageError that says why; a message it cannot encode goes to the
  * Python encoder. The differential tests hold both to the reference implementation.
  *
- * Arrays are little-endian float32/float64, one-dimensional; messages.py builds no program for
+ * Arrays are little-endian float32/float64, one-dimensional; codec.py builds no program for
  * anything else, and only on a little-endian host.
  */
 #define PY_SSIZE_T_CLEAN
@@ -1018,7 +1018,7 @@ static PyTypeObject EncoderType = {
 static struct PyModuleDef ccodec_module = {
     PyModuleDef_HEAD_INIT,
     .m_name = "afrg_shared._ccodec",
-    .m_doc = "The canonical-layout message codec, compiled (see messages.py).",
+    .m_doc = "The canonical-layout message codec, compiled (see codec.py).",
     .m_size = -1,
 };
 

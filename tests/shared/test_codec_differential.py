@@ -1,6 +1,6 @@
 """The generated codec behaves exactly like the straightforward reference codec.
 
-messages.py generates, per message class, a struct-based decoder/encoder for the canonical
+codec.py generates, per message class, a struct-based decoder/encoder for the canonical
 payload layout plus inlined map and constructor checks; each hands whatever it does not accept
 outright back to the reference validators. These tests drive both with valid messages, with
 byte-level and map-level corruptions of real payloads and with bad constructor arguments, and
@@ -20,6 +20,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from afrg_shared import codec
 from afrg_shared import messages as m
 from afrg_shared.examples import example_messages
 from afrg_shared.messages import (AudioChunk, JobRequest, JobStatus, MessageError, ProcessTruth, PsdFrame, RobotState,
@@ -33,19 +34,19 @@ FAST = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCh
 # -- the reference: unpack, then one validator call per field ---------------------------------
 
 def reference_decode(cls, payload):
-    raw = m._unpack_map(payload)
+    raw = codec._unpack_map(payload)
     if raw.get("kind") != cls.KIND:
         raise MessageError(f"expected a {cls.KIND!r} message, got kind {raw.get('kind')!r}")
-    return m._reference_from_map(cls, raw)
+    return codec._reference_from_map(cls, raw)
 
 
 def reference_decode_any(payload):
-    raw = m._unpack_map(payload)
+    raw = codec._unpack_map(payload)
     kind = raw.get("kind")
     cls = message_types().get(kind) if type(kind) is str else None
     if cls is None:
         raise MessageError(f"unknown message kind {kind!r}")
-    return m._reference_from_map(cls, raw)
+    return codec._reference_from_map(cls, raw)
 
 
 def reference_construct(cls, kwargs):
@@ -59,7 +60,7 @@ def reference_construct(cls, kwargs):
         else:
             values[f.name] = f.default_factory()
     msg.__dict__.update(values)
-    m._reference_post_init(msg)
+    codec._reference_post_init(msg)
     return msg
 
 
@@ -152,9 +153,9 @@ def test_valid_messages_encode_to_the_reference_map_and_decode_identically_on_ev
     cls = type(msg)
     gen = m._generated(cls)
     payload = msg.encode()
-    assert msgpack.unpackb(payload) == msgpack.unpackb(m._reference_encode(msg)) == m._reference_to_dict(msg)
+    assert msgpack.unpackb(payload) == msgpack.unpackb(codec._reference_encode(msg)) == codec._reference_to_dict(msg)
     assert gen["encode"](msg) == payload  # the generated Python writes the same bytes as the compiled codec
-    assert msg.to_dict() == m._reference_to_dict(msg)
+    assert msg.to_dict() == codec._reference_to_dict(msg)
     # what was constructed, with arrays read-only as decoded arrays are
     want = ("ok", cls.__name__, tuple((k, canonical(v)[:-1] + (False,) if isinstance(v, np.ndarray) else canonical(v))
                                       for k, v in vars(msg).items()))

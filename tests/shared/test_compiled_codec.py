@@ -16,6 +16,7 @@ import sys
 import numpy as np
 import pytest
 
+from afrg_shared import codec
 from afrg_shared import messages as m
 from afrg_shared.examples import example_messages
 from afrg_shared.messages import MessageError, ProcessTruth, message_types
@@ -26,13 +27,13 @@ pytestmark = pytest.mark.skipif(os.environ.get("AFRG_PURE_PYTHON_CODEC", "") not
 
 
 def test_the_extension_is_built_and_every_message_type_uses_it():
-    assert m._ccodec is not None, "afrg_shared._ccodec was not built: is a C compiler installed?"
+    assert codec._ccodec is not None, "afrg_shared._ccodec was not built: is a C compiler installed?"
     assert m.compiled_codec_enabled()
     for kind, msg in EXAMPLES.items():
         cls = type(msg)
         msg.encode(), cls.decode(msg.encode())  # installs the generated methods
-        assert type(cls.__dict__["encode"]) is m._ccodec.Encoder, kind
-        assert type(cls.__dict__["decode"].__func__) is m._ccodec.Decoder, kind
+        assert type(cls.__dict__["encode"]) is codec._ccodec.Encoder, kind
+        assert type(cls.__dict__["decode"].__func__) is codec._ccodec.Decoder, kind
 
 
 def test_the_pure_python_switch_writes_and_reads_the_same_bytes():
