@@ -163,8 +163,12 @@ parse_step(PyObject *t, Step *s)
             }
             s->bytes = Py_NewRef(mid);
         }
-        if (!PyErr_Occurred() && s->width != 4 && s->width != 8) {
-            PyErr_SetString(PyExc_ValueError, "arrays are float32 or float64");
+        if (PyErr_Occurred())
+            return -1;
+        PyArray_Descr *descr = (PyArray_Descr *)s->dtype;
+        if ((s->width != 4 && s->width != 8) || descr->kind != 'f' || PyDataType_ELSIZE(descr) != s->width
+            || !PyArray_ISNBO(descr->byteorder) || s->max_len < 0) {
+            PyErr_SetString(PyExc_ValueError, "arrays are native little-endian float32 or float64, counts >= 0");
             return -1;
         }
         f32_bounds(s->flo, s->fhi, &s->flo32, &s->fhi32);
@@ -388,6 +392,7 @@ decode_array(Decoder *self, const Step *s, PyObject *payload, Py_ssize_t *o, PyO
     const unsigned char *p = (const unsigned char *)PyBytes_AS_STRING(payload);
     Py_ssize_t len = PyBytes_GET_SIZE(payload);
     Py_ssize_t count, nbytes, at = *o;
+    uint64_t wire_count, wire_nbytes;
     if (s->op == OP_FIXED) {
         count = s->max_len;
         nbytes = count * s->width;
@@ -396,27 +401,41 @@ decode_array(Decoder *self, const Step *s, PyObject *payload, Py_ssize_t *o, PyO
         Py_ssize_t mid = PyBytes_GET_SIZE(s->bytes);
         if (len - at < 8 + mid)
             return 0;
-        count = be32(p + at);
+        wire_count = be32(p + at);
         if (memcmp(p + at + 4, PyBytes_AS_STRING(s->bytes), mid) != 0)
             return 0;
-        nbytes = be32(p + at + 4 + mid);
+        wire_nbytes = be32(p + at + 4 + mid);
         at += 8 + mid;
-        if (count > s->max_len || nbytes != count * s->width)
+        if (wire_count > (uint64_t)s->max_len || wire_nbytes != wire_count * (uint64_t)s->width)
             return 0;
+        count = (Py_ssize_t)wire_count;  /* <= max_len: fits */
+        nbytes = count * s->width;
     }
     if (len - at < nbytes)
         return 0;
     if (!(s->width == 4 ? f32_ok(p + at, count, s->flo32, s->fhi32) : f64_ok(p + at, count, s->flo, s->fhi)))
         return 0;
-    /* A read-only view of the payload, which it keeps alive: what frombuffer of a slice gives,
-       without the copy and for a tenth of frombuffer's cost. */
+    /* A read-only array over the payload, which it keeps alive: what frombuffer of a slice
+       gives, for a tenth of frombuffer's cost. Where the items are not aligned in the payload,
+       over an (aligned) copy of them, as the Python paths give. */
+    PyObject *base = payload;
+    const unsigned char *data = p + at;
+    if ((uintptr_t)data % (uintptr_t)s->width != 0) {
+        base = PyBytes_FromStringAndSize((const char *)data, nbytes);
+        if (base == NULL)
+            return -1;
+        data = (const unsigned char *)PyBytes_AS_STRING(base);
+    }
+    else
+        Py_INCREF(base);
     npy_intp dims[1] = {count};
     Py_INCREF(s->dtype);  /* stolen */
-    *out = PyArray_NewFromDescr(&PyArray_Type, (PyArray_Descr *)s->dtype, 1, dims, NULL, (void *)(p + at), 0, NULL);
-    if (*out == NULL)
+    *out = PyArray_NewFromDescr(&PyArray_Type, (PyArray_Descr *)s->dtype, 1, dims, NULL, (void *)data, 0, NULL);
+    if (*out == NULL) {
+        Py_DECREF(base);
         return -1;
-    Py_INCREF(payload);
-    if (PyArray_SetBaseObject((PyArrayObject *)*out, payload) < 0) {  /* steals payload */
+    }
+    if (PyArray_SetBaseObject((PyArrayObject *)*out, base) < 0) {  /* steals base */
         Py_CLEAR(*out);
         return -1;
     }
@@ -480,11 +499,11 @@ decode_fields(Decoder *self, PyObject *payload, PyObject **values)
         case OP_STR: {
             if (len - o < s->width)
                 return 0;
-            Py_ssize_t n = s->width == 1 ? p[o] : s->width == 2 ? ((Py_ssize_t)p[o] << 8) | p[o + 1]
-                                                                : (Py_ssize_t)be32(p + o);
+            uint64_t wire_n = s->width == 1 ? p[o] : s->width == 2 ? ((uint64_t)p[o] << 8) | p[o + 1] : be32(p + o);
             o += s->width;
-            if (len - o < n)
+            if ((uint64_t)(len - o) < wire_n)
                 return 0;
+            Py_ssize_t n = (Py_ssize_t)wire_n;
             if (s->choices != NULL) {
                 for (Py_ssize_t k = 0; k < PyTuple_GET_SIZE(s->choices); k++) {
                     PyObject *c = PyTuple_GET_ITEM(s->choices, k);
@@ -556,6 +575,10 @@ static PyObject *
 Decoder_call(Decoder *self, PyObject *args, PyObject *kwargs)
 {
     PyObject *payload;
+    if (self->cls == NULL) {
+        PyErr_SetString(PyExc_TypeError, "the codec was not initialised");
+        return NULL;
+    }
     if (kwargs != NULL && PyDict_GET_SIZE(kwargs) != 0) {
         PyErr_SetString(PyExc_TypeError, "decode() takes no keyword arguments");
         return NULL;
@@ -710,6 +733,9 @@ typedef struct {
 static Py_ssize_t
 size_array(const Step *s, Part *part)
 {
+    if (!PyArray_CheckExact(part->obj)
+        || !PyArray_EquivTypes(PyArray_DESCR((PyArrayObject *)part->obj), (PyArray_Descr *)s->dtype))
+        return -1;  /* what the constructor would not have let through: the Python path decides */
     if (PyObject_GetBuffer(part->obj, &part->view, PyBUF_C_CONTIGUOUS) < 0) {
         PyErr_Clear();
         return -1;
@@ -953,6 +979,10 @@ static PyObject *
 Encoder_call(Encoder *self, PyObject *args, PyObject *kwargs)
 {
     PyObject *msg;
+    if (self->cls == NULL) {
+        PyErr_SetString(PyExc_TypeError, "the codec was not initialised");
+        return NULL;
+    }
     if (kwargs != NULL && PyDict_GET_SIZE(kwargs) != 0) {
         PyErr_SetString(PyExc_TypeError, "encode() takes no keyword arguments");
         return NULL;

@@ -288,10 +288,16 @@ class _Codec:
     arrays: tuple[str, ...]
 
 
+_HEADER_KEYS = frozenset({"v", "kind"})
+
+
 def _codec_of(cls: type) -> _Codec:
     codec = cls.__dict__.get("_codec")
     if codec is None:
         fields = dataclasses.fields(cls)
+        clash = {f.name for f in fields} & _HEADER_KEYS
+        if clash:
+            raise TypeError(f"{cls.__qualname__}: field names {sorted(clash)} are the payload's header keys")
         defaults = {}
         required = set()
         for f in fields:
@@ -303,7 +309,7 @@ def _codec_of(cls: type) -> _Codec:
                 required.add(f.name)
         codec = _Codec(
             names=tuple(f.name for f in fields),
-            allowed=frozenset(f.name for f in fields) | {"v", "kind"},
+            allowed=frozenset(f.name for f in fields) | _HEADER_KEYS,
             required=frozenset(required),
             defaults=defaults,
             wire=tuple((f.name, _compile_validator(f"{cls.KIND}.{f.name}", f.metadata["spec"], from_wire=True))
@@ -465,6 +471,29 @@ def _float_bits(dtype: np.dtype) -> tuple[str, str] | None:
     return {2: ("e", "H"), 4: ("f", "I"), 8: ("d", "Q")}[dtype.itemsize]
 
 
+def _float_of_bits(u: int, bits: tuple[str, str]) -> float:
+    return struct.unpack("<" + bits[0], struct.pack("<" + bits[1], u))[0]
+
+
+def _bits_at_most(x: float, bits: tuple[str, str]) -> int:
+    """Bit pattern of the largest float of the format at most ``x`` (``x`` >= 0, finite).
+
+    For non-negative floats the patterns, as unsigned ints, are ordered like the values; packing
+    rounds to the nearest, which may be above ``x``.
+    """
+    try:
+        u = struct.unpack("<" + bits[1], struct.pack("<" + bits[0], x))[0]
+    except OverflowError:  # beyond the format's finite range: its largest finite float
+        return {"H": 0x7BFF, "I": 0x7F7FFFFF}[bits[1]]
+    return u - 1 if _float_of_bits(u, bits) > x else u
+
+
+def _bits_at_least(x: float, bits: tuple[str, str]) -> int:
+    """Bit pattern of the smallest float of the format at least ``x`` (``x`` >= 0, finite)."""
+    u = struct.unpack("<" + bits[1], struct.pack("<" + bits[0], x))[0]
+    return u + 1 if _float_of_bits(u, bits) < x else u
+
+
 def _safe_top_bytes(dtype: np.dtype, lo: float | None, hi: float | None) -> bytes:
     """The most significant bytes b such that every float whose top byte is b is finite and in [lo, hi].
 
@@ -518,7 +547,7 @@ def _values_check(src: _Source, flat: str, count: str | int, spec: Spec, dtype: 
     def python_screened() -> None:
         if bits is not None and spec.lo is not None and spec.lo >= 0.0 and hi_test:
             # -0.0 and anything else negative has the sign bit set: screened out, checked exactly
-            limits = [struct.unpack("<" + bits[1], struct.pack("<" + bits[0], x))[0] for x in (spec.lo, spec.hi)]
+            limits = [_bits_at_least(spec.lo, bits), _bits_at_most(spec.hi, bits)]
             ns[f"_UF{key}"] = tuple(f"<{k}{bits[1]}" for k in range(_PY_CHECK_MAX_ITEMS + 1))
             src(f"u = _unpack(_UF{key}[{count}], {raw})")
             test = f"max(u) > {limits[1]}" + (f" or min(u) < {limits[0]}" if spec.lo > 0.0 else "")

@@ -68,7 +68,7 @@ def canonical(value):
     """A comparable form that tells apart what == does not (-0.0, dtype, writeability)."""
     if isinstance(value, np.ndarray):
         return ("array", value.dtype.str, value.shape, value.tobytes(), value.flags.c_contiguous,
-                value.flags.writeable)
+                value.flags.aligned, value.flags.writeable)
     if type(value) is float:
         return ("float", value.hex())
     if isinstance(value, dict):
@@ -518,6 +518,19 @@ def test_optional_array_round_trips_present_and_absent():
     assert JobRequest.decode(EXAMPLES["job_request"].encode()).points_m is None
 
 
+def test_a_field_named_like_a_header_key_is_refused():
+    @dataclasses.dataclass(frozen=True, kw_only=True)
+    class Clashing(m.Message):
+        KIND = "test_clashing"
+        kind: str = m.text(default="x")
+
+    try:
+        with pytest.raises(TypeError, match="header keys"):
+            Clashing(seq=1, t=0.0)
+    finally:
+        m._REGISTRY.pop("test_clashing", None)
+
+
 def test_a_subclass_gets_its_own_codec():
     @dataclasses.dataclass(frozen=True, kw_only=True)
     class TaggedWrench(m.Wrench):
@@ -568,8 +581,12 @@ def _odd_bounds_values():
     tenth = float(f32(0.1))  # 0.10000000149..., just above 0.1
     below = float(np.nextafter(f32(0.1), f32(0)))
     third = 1 / 3
+    above_milli = float(np.float32(1e-3))  # 0.0010000000474..., above 1e-3
     return {"tenth": [tenth, -tenth, below, -below, 0.0, -0.0, math.nan, math.inf],
+            "positive_tenth": [tenth, below, 0.0, -0.0, math.nan],
             "huge": [3.4e38, -3.4e38, math.inf, -math.inf, math.nan, 0.0],
+            "positive_huge": [3.4e38, math.inf, above_milli, float(np.nextafter(np.float32(1e-3), np.float32(0))),
+                              1e-3, 0.0],
             "third": [third, -third, math.nextafter(third, 1), math.nextafter(-third, -1), math.nan]}
 
 
@@ -578,11 +595,14 @@ def test_float32_bounds_that_float32_cannot_hold_decode_like_the_reference():
     class _OddBounds(m.Message):
         KIND = "test_odd_bounds"
         tenth: np.ndarray = m.array("<f4", (None,), lo=-0.1, hi=0.1, max_items=64)
+        positive_tenth: np.ndarray = m.array("<f4", (None,), lo=0.0, hi=0.1, max_items=64)  # bit-pattern screen
         huge: np.ndarray = m.array("<f4", (2,), lo=None, hi=1e39)
+        positive_huge: np.ndarray = m.array("<f4", (None,), lo=1e-3, hi=1e39, max_items=64)
         third: np.ndarray = m.array("<f8", (None,), lo=-1 / 3, hi=1 / 3, max_items=64)
 
     try:
-        ok = _OddBounds(seq=1, t=0.0, tenth=np.zeros(3, "<f4"), huge=np.zeros(2, "<f4"), third=np.zeros(2))
+        ok = _OddBounds(seq=1, t=0.0, tenth=np.zeros(3, "<f4"), positive_tenth=np.full(4, 0.05, "<f4"),
+                        huge=np.zeros(2, "<f4"), positive_huge=np.full(5, 1.0, "<f4"), third=np.zeros(2))
         gen = m._generated(_OddBounds)
         assert "c_decode" in gen
         payload = ok.encode()
@@ -594,7 +614,13 @@ def test_float32_bounds_that_float32_cannot_hold_decode_like_the_reference():
                     bad[1] = value
                 patched = payload.replace(arr.tobytes(), bad.tobytes(), 1)
                 assert_decoders_agree(_OddBounds, patched)
-        # the two that decide it: float32(0.1) is above 0.1, the float below it is inside
+        # the ones that decide it: float32(0.1) is above 0.1, the float below it is inside
+        back = _OddBounds.decode(payload.replace(ok.positive_tenth.tobytes(),
+                                                 np.full(4, np.nextafter(np.float32(0.1), np.float32(0))).astype(
+                                                     "<f4").tobytes(), 1))
+        assert back.positive_tenth[0] < 0.1
+        with pytest.raises(MessageError, match="positive_tenth"):
+            _OddBounds.decode(payload.replace(ok.positive_tenth.tobytes(), np.full(4, 0.1, "<f4").tobytes(), 1))
         tenth = np.array([np.float32(0.1)], "<f4")
         assert assert_decoders_agree(_OddBounds, payload.replace(ok.tenth.tobytes(), np.zeros(2, "<f4").tobytes()
                                                                  + tenth.tobytes(), 1))[0] == "error"

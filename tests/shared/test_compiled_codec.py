@@ -61,12 +61,43 @@ def test_encode_works_bound_unbound_and_refuses_bad_calls():
         cls.decode()
 
 
+def test_what_the_constructor_would_refuse_is_encoded_by_the_python_path():
+    """Attributes forced past the constructor: the compiled encoder leaves them to the Python one."""
+    import array
+
+    msg = EXAMPLES["audio_chunk"]
+    forced = type(msg)(**{f: getattr(msg, f) for f in ("seq", "t", "tick", "sample_rate_hz", "start_sample",
+                                                        "samples", "source")})
+    object.__setattr__(forced, "samples", array.array("f", [0.1, 0.2]))
+    with pytest.raises(AttributeError):
+        m._generated(type(msg))["encode"](forced)
+    with pytest.raises(AttributeError):
+        forced.encode()
+    object.__setattr__(forced, "samples", msg.samples.astype("<i4"))  # same item size, not floats
+    assert forced.encode() == m._generated(type(msg))["encode"](forced)
+
+
+def test_an_uninitialised_codec_raises_instead_of_crashing():
+    with pytest.raises(TypeError, match="not initialised"):
+        codec._ccodec.Decoder.__new__(codec._ccodec.Decoder)(b"x")
+    with pytest.raises(TypeError, match="not initialised"):
+        codec._ccodec.Encoder.__new__(codec._ccodec.Encoder)(EXAMPLES["wrench"])
+
+
+def test_decoded_arrays_are_aligned_like_the_python_paths_give_them():
+    for kind, msg in EXAMPLES.items():
+        back = type(msg).decode(msg.encode())
+        for name, value in vars(back).items():
+            if isinstance(value, np.ndarray):
+                assert value.flags.aligned, (kind, name)
+
+
 def test_decoded_arrays_are_read_only_views_that_keep_their_payload_alive():
     msg = EXAMPLES["process_truth"]
     payload = bytes(msg.encode())  # a fresh object of its own
     before = sys.getrefcount(payload)
     back = ProcessTruth.decode(payload)
-    assert sys.getrefcount(payload) == before + 1  # held by depth_mm's base, nothing else
+    assert sys.getrefcount(payload) <= before + 1  # at most depth_mm's base (a copy when misaligned)
     with pytest.raises(ValueError):
         back.depth_mm.setflags(write=True)  # the bytes are immutable
     with pytest.raises(ValueError):
