@@ -738,6 +738,40 @@ def _emit_new(src: _Source, fields: list[tuple[str, Spec]]) -> None:
     src("return m")
 
 
+# The canonical layout's pieces, shared by the generated Python and the compiled step table.
+
+def _layout_header(cls: type, fields: list) -> bytes:
+    """Map header, ``v`` and ``kind``: the bytes every canonical payload of ``cls`` starts with."""
+    n = len(fields) + 2
+    header = bytes([0x80 | n]) if n <= 15 else b"\xde" + struct.pack(">H", n)
+    return header + _pk("v") + _pk(cls.VERSION) + _pk("kind") + _pk(cls.KIND)
+
+
+def _layout_int_signed(spec: Spec) -> bool:
+    """Whether an int field is written as int64 (0xd3) rather than uint64 (0xcf)."""
+    return spec.lo is None or spec.lo < 0
+
+
+def _layout_str(spec: Spec) -> tuple[bytes, int]:
+    """The tag and length width of a str field: wide enough for ``max_len`` in UTF-8."""
+    most = 4 * spec.max_len
+    return (b"\xd9", 1) if most <= 0xFF else (b"\xda", 2) if most <= 0xFFFF else (b"\xdb", 4)
+
+
+def _layout_array_head(spec: Spec) -> bytes:
+    """An array map up to its data: through the bin header when the shape is fixed, through
+    the shape list's header (its dims follow as uint32) when it is not."""
+    dtype = np.dtype(spec.dtype)
+    head = b"\x83" + _pk("dtype") + _pk(dtype.str) + _pk("shape")
+    if all(d is not None for d in spec.shape):
+        return head + _pk(list(spec.shape)) + _pk("data") + _bin_header(math.prod(spec.shape) * dtype.itemsize)
+    return head + bytes([0x90 | len(spec.shape)])
+
+
+#: After a free-shape array's dims: the ``data`` key and a bin32 tag (its length follows).
+_LAYOUT_DATA_BIN32 = _pk("data") + b"\xc6"
+
+
 def _template_ops(fields: list[tuple[str, Spec]], cls: type) -> list[tuple] | None:
     """The canonical layout of a class as a list of ops, or None if it has none.
 
@@ -750,22 +784,20 @@ def _template_ops(fields: list[tuple[str, Spec]], cls: type) -> list[tuple] | No
     value running to the end of the payload (a float map). Encoder pre-statements go in ``pre``
     entries of the form ``("pre", line)``.
     """
-    n = len(fields) + 2
-    header = bytes([0x80 | n]) if n <= 15 else b"\xde" + struct.pack(">H", n)
-    ops: list[tuple] = [("const", header + _pk("v") + _pk(cls.VERSION) + _pk("kind") + _pk(cls.KIND))]
+    ops: list[tuple] = [("const", _layout_header(cls, fields))]
     for i, (name, spec) in enumerate(fields):
         ops.append(("const", _pk(name)))
         kind = spec.kind
         if kind == "float":
             ops += [("const", b"\xcb"), ("val", "d", f"f{i}", f"self.{name}")]
         elif kind == "int":
-            signed = spec.lo is None or spec.lo < 0
+            signed = _layout_int_signed(spec)
             ops += [("const", b"\xd3" if signed else b"\xcf"), ("val", "q" if signed else "Q", f"f{i}", f"self.{name}")]
         elif kind == "bool":  # 0xc2 false, 0xc3 true
             ops.append(("val", "B", f"f{i}", f"194 + self.{name}"))
         elif kind == "str":
-            most = 4 * spec.max_len  # UTF-8 bytes
-            tag, fmt = (b"\xd9", "B") if most <= 0xFF else (b"\xda", "H") if most <= 0xFFFF else (b"\xdb", "I")
+            tag, width = _layout_str(spec)
+            fmt = {1: "B", 2: "H", 4: "I"}[width]
             ops += [("pre", f"s{i} = self.{name}.encode()"), ("const", tag), ("val", fmt, f"L{i}", f"len(s{i})"),
                     ("blob", f"s{i}", f"L{i}", f"s{i}")]
         elif kind == "array":
@@ -783,20 +815,17 @@ def _template_ops(fields: list[tuple[str, Spec]], cls: type) -> list[tuple] | No
 
 
 def _template_array_ops(i: int, name: str, spec: Spec) -> list[tuple] | None:
-    dtype = np.dtype(spec.dtype)
     want = spec.shape
-    head = b"\x83" + _pk("dtype") + _pk(dtype.str) + _pk("shape")
     if all(d is not None for d in want):
-        size = math.prod(want) * dtype.itemsize
-        return [("const", head + _pk(list(want)) + _pk("data") + _bin_header(size)),
-                ("fixed", f"{size}s", f"d{i}", f"a{i}")]
+        size = math.prod(want) * np.dtype(spec.dtype).itemsize
+        return [("const", _layout_array_head(spec)), ("fixed", f"{size}s", f"d{i}", f"a{i}")]
     if len(want) > 15:
         return None
-    ops: list[tuple] = [("const", head + bytes([0x90 | len(want)]))]
+    ops: list[tuple] = [("const", _layout_array_head(spec))]
     for k in range(len(want)):
         dim = f"len(a{i})" if len(want) == 1 else f"a{i}.shape[{k}]"
         ops += [("const", b"\xce"), ("val", "I", f"n{i}_{k}", dim)]
-    ops += [("const", _pk("data") + b"\xc6"), ("val", "I", f"nb{i}", f"a{i}.nbytes"), ("blob", f"d{i}", f"nb{i}", f"a{i}")]
+    ops += [("const", _LAYOUT_DATA_BIN32), ("val", "I", f"nb{i}", f"a{i}.nbytes"), ("blob", f"d{i}", f"nb{i}", f"a{i}")]
     return ops
 
 
@@ -1058,9 +1087,7 @@ def _c_program(cls: type, fields: list[tuple[str, Spec]]) -> tuple | None:
     """
     if sys.byteorder != "little":
         return None
-    n = len(fields) + 2
-    header = bytes([0x80 | n]) if n <= 15 else b"\xde" + struct.pack(">H", n)
-    steps: list[tuple] = [(0, header + _pk("v") + _pk(cls.VERSION) + _pk("kind") + _pk(cls.KIND))]
+    steps: list[tuple] = [(0, _layout_header(cls, fields))]
     for i, (name, spec) in enumerate(fields):
         steps.append((0, _pk(name)))
         kind = spec.kind
@@ -1069,7 +1096,7 @@ def _c_program(cls: type, fields: list[tuple[str, Spec]]) -> tuple | None:
             hi = math.inf if spec.hi is None else float(spec.hi)
             steps += [(0, b"\xcb"), (1, name, lo, hi)]
         elif kind == "int":
-            signed = spec.lo is None or spec.lo < 0
+            signed = _layout_int_signed(spec)
             least, most = _INT64 if signed else _UINT64
             lo = least if spec.lo is None else max(least, spec.lo)
             hi = most if spec.hi is None else min(most, spec.hi)
@@ -1077,8 +1104,7 @@ def _c_program(cls: type, fields: list[tuple[str, Spec]]) -> tuple | None:
         elif kind == "bool":
             steps.append((4, name))
         elif kind == "str":
-            most = 4 * spec.max_len
-            tag, width = (b"\xd9", 1) if most <= 0xFF else (b"\xda", 2) if most <= 0xFFFF else (b"\xdb", 4)
+            tag, width = _layout_str(spec)
             choices = None if spec.choices is None else tuple(c for c in spec.choices if len(c) <= spec.max_len)
             steps += [(0, tag), (5, name, width, spec.max_len, choices)]
         elif kind == "array":
@@ -1107,14 +1133,13 @@ def _c_array(name: str, spec: Spec) -> tuple[bytes, tuple] | None:
         return None
     lo = -math.inf if spec.lo is None else float(spec.lo)
     hi = math.inf if spec.hi is None else float(spec.hi)
-    head = b"\x83" + _pk("dtype") + _pk(dtype.str) + _pk("shape")
     (count,) = spec.shape
-    if count is None:
-        return head + b"\x91\xce", (7, name, dtype, dtype.itemsize, spec.max_items, lo, hi, _pk("data") + b"\xc6")
+    if count is None:  # the dim's uint32 tag belongs to the header here, its value to the step
+        return (_layout_array_head(spec) + b"\xce",
+                (7, name, dtype, dtype.itemsize, spec.max_items, lo, hi, _LAYOUT_DATA_BIN32))
     if count > spec.max_items:
         return None
-    size = count * dtype.itemsize
-    return head + _pk([count]) + _pk("data") + _bin_header(size), (6, name, dtype, dtype.itemsize, count, lo, hi)
+    return _layout_array_head(spec), (6, name, dtype, dtype.itemsize, count, lo, hi)
 
 
 def _generated_of(cls: type) -> dict[str, Any]:

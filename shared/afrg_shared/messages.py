@@ -70,7 +70,7 @@ class Message:
 
     ``t`` is simulation time in lock-step mode and monotonic wall time in real-time mode.
     Constructing a message validates it, so an invalid message cannot be published either.
-    Arrays of decoded messages are read-only views of the payload.
+    Arrays of decoded messages are read-only (views of the payload, or of an aligned copy).
     """
 
     KIND: ClassVar[str] = ""
