@@ -114,12 +114,27 @@ class Message:
 
 def decode_any(payload: bytes | bytearray | memoryview) -> Message:
     """Decode a payload of any registered kind (used by the telemetry bridge)."""
+    cls = _kind_named_up_front(payload)
+    if cls is not None:  # a canonical payload: its class's fast decoder
+        try:
+            return cls.decode(payload)
+        except MessageError:
+            pass  # another spelling, or invalid: the general path decides and words the error
     raw = _unpack_map(payload)
     kind = raw.get("kind")
     cls = _REGISTRY.get(kind) if type(kind) is str else None
     if cls is None:
         raise MessageError(f"unknown message kind {kind!r}")
     return cls._from_map(raw)
+
+
+def _kind_named_up_front(payload: Any) -> type[Message] | None:
+    """The registered class a payload names where canonical payloads name it (a hint only:
+    whatever ``cls.decode`` accepts has that kind, so it is what the general path would give)."""
+    if type(payload) is not bytes or payload[1:3] != b"\xa1v" or payload[4:9] != b"\xa4kind" or len(payload) < 10:
+        return None
+    n = payload[9] - 0xA0  # a fixstr
+    return _REGISTRY.get(payload[10:10 + n].decode("utf-8", "replace")) if 0 <= n <= 31 else None
 
 
 def message_types() -> dict[str, type[Message]]:

@@ -518,6 +518,17 @@ def test_optional_array_round_trips_present_and_absent():
     assert JobRequest.decode(EXAMPLES["job_request"].encode()).points_m is None
 
 
+def test_decode_any_follows_the_map_not_the_kind_its_first_bytes_name():
+    pk = msgpack.packb
+    items = msgpack.unpackb(EXAMPLES["force_estimate"].encode())  # v, kind, then the fields
+    # "wrench" where canonical payloads name their kind; a later duplicate key says otherwise
+    payload = bytes([0x80 | (len(items) + 1)]) + pk("v") + pk(1) + pk("kind") + pk("wrench") + b"".join(
+        pk(k) + pk(v) for k, v in items.items() if k not in ("v",))
+    assert reference_decode_any(payload) == decode_any(payload)
+    assert type(decode_any(payload)).KIND == "force_estimate"
+    assert_decoders_agree(TYPES["wrench"], payload)
+
+
 def test_a_field_named_like_a_header_key_is_refused():
     @dataclasses.dataclass(frozen=True, kw_only=True)
     class Clashing(m.Message):
