@@ -109,6 +109,11 @@ def _range_text(spec: Spec) -> str:
     return f"[{'-inf' if spec.lo is None else spec.lo}, {'inf' if spec.hi is None else spec.hi}]"
 
 
+def _float_bounds(spec: Spec) -> tuple[float, float]:
+    """A spec's bounds as floats, an open end as -inf/inf."""
+    return (-math.inf if spec.lo is None else float(spec.lo), math.inf if spec.hi is None else float(spec.hi))
+
+
 def _compile_validator(name: str, spec: Spec, *, from_wire: bool) -> Callable[[Any], Any]:
     """The reference checker of one field: returns the canonical value or raises MessageError.
 
@@ -116,8 +121,7 @@ def _compile_validator(name: str, spec: Spec, *, from_wire: bool) -> Callable[[A
     accept a subset of it and hand anything else back to them, so every error message, and every
     coercion (an int where a float is expected, a list where an array is), comes from here.
     """
-    lo = -math.inf if spec.lo is None else float(spec.lo)
-    hi = math.inf if spec.hi is None else float(spec.hi)
+    lo, hi = _float_bounds(spec)
     kind = spec.kind
 
     if kind == "float":
@@ -1066,6 +1070,8 @@ def _template_array_build(src: _Source, i: int, spec: Spec, ns: dict, fail: str)
         src(f"f{i} = f{i}.reshape(({', '.join(f'n{i}_{k}' for k in range(len(want)))},))")
 
 
+#: Step codes of ``_ccodec`` (its ``OP_*`` enum): what each step of a program reads and writes.
+_C_CONST, _C_F64, _C_I64, _C_U64, _C_BOOL, _C_STR, _C_FIXED, _C_FREE, _C_OPT, _C_TAIL = range(10)
 _INT64 = (-(1 << 63), (1 << 63) - 1)
 _UINT64 = (0, (1 << 64) - 1)
 
@@ -1087,40 +1093,38 @@ def _c_program(cls: type, fields: list[tuple[str, Spec]]) -> tuple | None:
     """
     if sys.byteorder != "little":
         return None
-    steps: list[tuple] = [(0, _layout_header(cls, fields))]
+    steps: list[tuple] = [(_C_CONST, _layout_header(cls, fields))]
     for i, (name, spec) in enumerate(fields):
-        steps.append((0, _pk(name)))
+        steps.append((_C_CONST, _pk(name)))
         kind = spec.kind
         if kind == "float":
-            lo = -math.inf if spec.lo is None else float(spec.lo)
-            hi = math.inf if spec.hi is None else float(spec.hi)
-            steps += [(0, b"\xcb"), (1, name, lo, hi)]
+            steps += [(_C_CONST, b"\xcb"), (_C_F64, name, *_float_bounds(spec))]
         elif kind == "int":
             signed = _layout_int_signed(spec)
             least, most = _INT64 if signed else _UINT64
             lo = least if spec.lo is None else max(least, spec.lo)
             hi = most if spec.hi is None else min(most, spec.hi)
-            steps += [(0, b"\xd3" if signed else b"\xcf"), (2 if signed else 3, name, lo, hi)]
+            steps += [(_C_CONST, b"\xd3" if signed else b"\xcf"), (_C_I64 if signed else _C_U64, name, lo, hi)]
         elif kind == "bool":
-            steps.append((4, name))
+            steps.append((_C_BOOL, name))
         elif kind == "str":
             tag, width = _layout_str(spec)
             choices = None if spec.choices is None else tuple(c for c in spec.choices if len(c) <= spec.max_len)
-            steps += [(0, tag), (5, name, width, spec.max_len, choices)]
+            steps += [(_C_CONST, tag), (_C_STR, name, width, spec.max_len, choices)]
         elif kind == "array":
             array = _c_array(name, spec)
             if array is None:
                 return None
             head, step = array
-            steps += [(8, name, head, step)] if spec.optional else [(0, head), step]
+            steps += [(_C_OPT, name, head, step)] if spec.optional else [(_C_CONST, head), step]
         elif kind == "float_map" and i == len(fields) - 1:
-            steps.append((9, name))
+            steps.append((_C_TAIL, name))
         else:
             return None
     merged: list[tuple] = []
     for step in steps:
-        if step[0] == 0 and merged and merged[-1][0] == 0:
-            merged[-1] = (0, merged[-1][1] + step[1])
+        if step[0] == _C_CONST and merged and merged[-1][0] == _C_CONST:
+            merged[-1] = (_C_CONST, merged[-1][1] + step[1])
         else:
             merged.append(step)
     return tuple(merged)
@@ -1131,15 +1135,14 @@ def _c_array(name: str, spec: Spec) -> tuple[bytes, tuple] | None:
     dtype = np.dtype(spec.dtype)
     if dtype.kind != "f" or dtype.itemsize not in (4, 8) or dtype.byteorder not in "<=" or len(spec.shape) != 1:
         return None
-    lo = -math.inf if spec.lo is None else float(spec.lo)
-    hi = math.inf if spec.hi is None else float(spec.hi)
+    lo, hi = _float_bounds(spec)
     (count,) = spec.shape
     if count is None:  # the dim's uint32 tag belongs to the header here, its value to the step
         return (_layout_array_head(spec) + b"\xce",
-                (7, name, dtype, dtype.itemsize, spec.max_items, lo, hi, _LAYOUT_DATA_BIN32))
+                (_C_FREE, name, dtype, dtype.itemsize, spec.max_items, lo, hi, _LAYOUT_DATA_BIN32))
     if count > spec.max_items:
         return None
-    return _layout_array_head(spec), (6, name, dtype, dtype.itemsize, count, lo, hi)
+    return _layout_array_head(spec), (_C_FIXED, name, dtype, dtype.itemsize, count, lo, hi)
 
 
 def _generated_of(cls: type) -> dict[str, Any]:
