@@ -32,13 +32,11 @@ import sys
 import threading
 import time
 
-from afrg_controller.grind import JobClientError, request_job
+from afrg_controller.grind import FINAL, JobClientError, JobEvents, request_job
 from afrg_shared.config import ZenohSettings
 from afrg_shared.keys import CellKeys
 from afrg_shared.messages import ForceEstimate, JobRequest, JobStatus, MessageError, ProcessTruth, RobotState
 from afrg_shared.session import open_session
-
-FINAL = ("done", "failed", "refused", "stopped")
 
 
 def emit(**fields) -> None:
@@ -58,14 +56,12 @@ class Observer:
         self.rate_hz = rate_hz
         self.estimator = estimator
         self.lock = threading.Lock()
-        self.events: list[JobStatus] = []
-        self.new_event = threading.Condition(self.lock)
+        self.events: list[JobStatus] = []  # the job's events, as JobEvents hands them over
         self.estimates: list[tuple[int, bool]] = []  # (tick, valid) of our estimator
         self.truth: list[tuple[int, float, bool]] = []  # (tick, fn_true_n, in_contact)
         self.robot_tick = -1
         self.recording = False
         self._subs = [
-            session.declare_subscriber(keys.job_events, self._decoded(JobStatus, self._on_event)),
             session.declare_subscriber(keys.force_estimate, self._decoded(ForceEstimate, self._on_estimate)),
             session.declare_subscriber(keys.process_truth, self._decoded(ProcessTruth, self._on_truth)),
             session.declare_subscriber(keys.robot_state, self._decoded(RobotState, self._on_state)),
@@ -80,11 +76,6 @@ class Observer:
                 return
             callback(msg)
         return on_sample
-
-    def _on_event(self, msg: JobStatus) -> None:
-        with self.new_event:
-            self.events.append(msg)
-            self.new_event.notify_all()
 
     def _on_estimate(self, msg: ForceEstimate) -> None:
         if msg.estimator == self.estimator:
@@ -159,6 +150,7 @@ def run(args) -> int:
     keys = CellKeys(args.cell)
     session = open_session(ZenohSettings(connect=[args.connect], listen=[args.listen]))
     obs = Observer(session, keys, args.estimator, args.rate_hz)
+    job_events = JobEvents(session, keys)
     emit(event="session")
     try:
         deadline = time.monotonic() + args.ready_timeout_s
@@ -186,19 +178,15 @@ def run(args) -> int:
         if reply.state in FINAL:
             emit(event="final", **summarize(obs, args.job_id, reply))
             return 0
-        printed = 0
-        end = time.monotonic() + args.timeout_s
-        final = None
-        with obs.new_event:
-            while final is None and time.monotonic() < end:
-                obs.new_event.wait(0.2)
-                mine = [e for e in obs.events if e.job_id == args.job_id]
-                for e in mine[printed:]:
-                    emit(event="status", state=e.state, tick=round(e.t * args.rate_hz), reason=e.reason,
-                         progress=e.progress, wall=round(time.time(), 3))
-                    if e.state in FINAL:
-                        final = e
-                printed = len(mine)
+
+        def on_event(e: JobStatus) -> None:
+            with obs.lock:
+                obs.events.append(e)
+            emit(event="status", state=e.state, tick=round(e.t * args.rate_hz), reason=e.reason,
+                 progress=e.progress, wall=round(time.time(), 3))
+
+        # accepted: a refusal event is the answer to an earlier attempt, never this job's end
+        final = job_events.wait_final(args.job_id, args.timeout_s, on_event, accepted=True)
         if final is None:
             emit(event="timeout", after_s=args.timeout_s)
             return 3
@@ -208,6 +196,7 @@ def run(args) -> int:
     finally:
         try:
             obs.close()
+            job_events.close()
             session.close()
         except Exception as exc:  # zenoh.ZError: closing waits for links a partition keeps dead
             emit(event="close_error", reason=str(exc))
