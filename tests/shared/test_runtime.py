@@ -8,7 +8,6 @@ import threading
 import time
 from pathlib import Path
 
-import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -149,8 +148,7 @@ def test_stats_queryable_reports_counters_in_process(endpoint):
         pub.put(example_messages()[2])
         client = open_session(ZenohSettings(connect=[endpoint]))
         try:
-            stats = None
-            assert wait_for(lambda: (stats := query_stats(client, KEYS, "probe", 0.5)) is not None, 10.0)
+            assert wait_for(lambda: query_stats(client, KEYS, "probe", 0.5) is not None, 10.0)
             stats = query_stats(client, KEYS, "probe")
         finally:
             client.close()

@@ -7,12 +7,11 @@ import os
 import signal
 import subprocess
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from afrg_estimator.dataset import DatasetRecorder, iter_trials, read_trial
+from afrg_estimator.dataset import iter_trials, read_trial
 from afrg_shared.procs import afrg_argv
 from afrg_stack.collect import CollectError, CollectSettings, collect, plan_trials
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from afrg_shared.cli import Command
 from afrg_shared.config import ConfigError, load_config, section, setting, to_dict
-from afrg_shared.messages import JobRequest, JobStatus
+from afrg_shared.messages import JobRequest
 from afrg_shared.metrics import force_metrics, line_residual_mm, linearity_r2, rmse
 
 from .cellrun import CellRunSpec, RunRecord, run_in_process, run_on_stack

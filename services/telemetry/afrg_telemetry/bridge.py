@@ -88,7 +88,10 @@ class TelemetryLogger:
         self._tcp_trail: deque = deque(maxlen=2000)
         self._joints = None
         self.logged = 0
-        self._urdf_dir = Path(urdf_dir or tempfile.mkdtemp(prefix="afrg-urdf-"))
+        # rerun's loaders may read the URDF after log_file_from_path returns: the directory
+        # lives as long as the logger (a TemporaryDirectory is also removed at interpreter exit)
+        self._urdf_tmp = None if urdf_dir else tempfile.TemporaryDirectory(prefix="afrg-urdf-")
+        self._urdf_dir = Path(urdf_dir or self._urdf_tmp.name)
 
     # ------------------------------------------------------------------ static scene
 

@@ -17,7 +17,7 @@ import rerun as rr
 import zenoh
 
 from afrg_shared.config import RuntimeSettings, section, setting
-from afrg_shared.procs import ManagedProcess, wait_for
+from afrg_shared.procs import ManagedProcess
 from afrg_shared.runtime import Service, query_stats
 
 from .bridge import TelemetryLogger
