@@ -252,6 +252,9 @@ class JobRequest(Message):
     job_id: str = text(max_len=64, default="")
     job: str = text(choices=JOB_KINDS, default="fixed-point")
     target_force_n: float = f64(-MAX_FORCE_N, MAX_FORCE_N, default=3.0)
+    # 0: the target from contact on (the paper's "intermittent" mode); > 0: the target ramps
+    # linearly from the contact threshold up to target_force_n over ramp_s ("continuous" mode)
+    ramp_s: float = f64(0.0, 1e5, default=0.0)
     duration_s: float = f64(0.0, 1e5, default=10.0)
     feed_rate_m_s: float = f64(0.0, 1.0, default=0.002)
     length_m: float = f64(0.0, 10.0, default=0.05)

@@ -18,6 +18,8 @@ import pytest
     (dict(job="line", feed_rate_m_s=0.0), "feed_rate_m_s"),
     (dict(job="fixed-point", duration_s=0.0), "duration_s"),
     (dict(job="fixed-point", points_m=np.array([0.01, 0.02])), "one point"),
+    (dict(job="fixed-point", duration_s=3.0, ramp_s=4.0), "never reach its target"),
+    (dict(job="line", length_m=0.01, feed_rate_m_s=0.004, ramp_s=3.0), "never reach its target"),
 ])
 def test_invalid_requests_are_refused_with_a_reason_and_the_arm_does_not_move(plant_loop, make_request,
                                                                              fields, reason):

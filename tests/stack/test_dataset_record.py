@@ -134,13 +134,21 @@ def _check_synchronised_trial(trial, target_n: float) -> None:
     assert abs(float(np.median(trial.normal_force_n[in_contact][-100:])) - target_n) < 0.3
 
 
-def test_two_fixed_point_jobs_become_two_synchronised_trials_that_train_reads(sim_cell, tmp_path):
+def _time_to_90_pct(trial) -> float:
+    """Seconds from the first tick in contact to the first F/T force >= 90 % of the target."""
+    contact_t = trial.truth["t_s"][int(np.argmax(trial.truth["in_contact"] > 0.5))]
+    reached = (trial.force_t_s >= contact_t) & (trial.normal_force_n >= 0.9 * trial.target_force_n)
+    return float(trial.force_t_s[int(np.argmax(reached))] - contact_t)
+
+
+def test_a_stepped_and_a_ramped_job_become_two_synchronised_trials_that_train_reads(sim_cell, tmp_path):
     out = tmp_path / "ds"
     rec = sim_cell.recorder(out, "--jobs", "2")
     for key in (KEYS.force_measured, KEYS.audio_raw):  # malformed payloads: dropped and counted
         sim_cell.session.put(key, b"\x93not a message")
     first = sim_cell.grind("fixed-point", "--force", "2", "--duration", "2", "--points", "0.005")
-    second = sim_cell.grind("fixed-point", "--force", "3", "--duration", "2", "--points", "0.012")
+    second = sim_cell.grind("fixed-point", "--force", "3", "--duration", "2", "--points", "0.012",
+                            "--ramp-s", "0.8")  # the paper's continuous mode
     assert first["state"] == second["state"] == "done"
     summary = summary_of(rec)
     assert summary["trials_written"] == 2, summary
@@ -150,14 +158,17 @@ def test_two_fixed_point_jobs_become_two_synchronised_trials_that_train_reads(si
     trials = sorted(iter_trials(out), key=lambda t: t.metadata["pass_start_t_s"])
     assert [t.metadata["job_id"] for t in trials] == [first["job_id"], second["job_id"]]
     assert summary["audio_s"] == pytest.approx(sum(t.duration_s for t in trials))
-    for trial, target in zip(trials, (2.0, 3.0)):
-        # the set point comes from the job's events (the recorder only listens)
-        assert trial.target_force_n == target and trial.mode == "intermittent"
+    for trial, target, mode in zip(trials, (2.0, 3.0), ("intermittent", "continuous")):
+        # the set point and the mode come from the job's events (the recorder only listens)
+        assert trial.target_force_n == target and trial.mode == mode
         meta = trial.metadata
         assert meta["cell"] == "cell0" and meta["source_host"] and meta["pass_label"] == "point 0"
         assert meta["clock"] == {s: "controller" for s in ("audio", "force", "robot", "truth")}
         assert meta["job_result"]["state"] == "done"
         _check_synchronised_trial(trial, target)
+    # the ramped trial's force reaches 90 % of its target after the ramp, the stepped one's well before
+    rise = [_time_to_90_pct(trial) for trial in trials]
+    assert rise[1] > 0.7 and rise[0] < rise[1] - 0.2, rise
 
     from afrg_audio.encoder import EncoderSettings
 

@@ -28,6 +28,9 @@ def grind_parser() -> argparse.ArgumentParser:
     parser.add_argument("job", nargs="?", default="fixed-point", choices=("fixed-point", "line", "trials"))
     parser.add_argument("--force", type=float, default=0.0, metavar="N",
                         help="target normal force (default: the controller's controller.target_force_n)")
+    parser.add_argument("--ramp-s", type=float, default=0.0, metavar="S",
+                        help="ramp the target up from contact over S seconds (the paper's continuous "
+                             "dataset mode; default 0: the target from contact on)")
     parser.add_argument("--duration", type=float, default=10.0, metavar="S",
                         help="time in contact per point (fixed-point, trials)")
     parser.add_argument("--feed-rate", type=float, default=0.002, metavar="M_S", help="line feed rate v_f")
@@ -60,7 +63,8 @@ def _run_grind(argv: list[str]) -> int:
     except ValueError:
         print(f"afrg grind: --points {args.points!r} must be comma-separated numbers (metres)")
         return 2
-    return run_grind(settings, GrindArgs(job=args.job, target_force_n=args.force, duration_s=args.duration,
+    return run_grind(settings, GrindArgs(job=args.job, target_force_n=args.force, ramp_s=args.ramp_s,
+                                         duration_s=args.duration,
                                          feed_rate_m_s=args.feed_rate, length_m=args.length, points_m=points,
                                          repetitions=args.repetitions, job_id=args.job_id,
                                          timeout_s=args.timeout, ready_timeout_s=args.wait_ready, stop=args.stop, status=args.status,

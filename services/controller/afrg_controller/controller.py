@@ -112,12 +112,6 @@ class Controller:
         self._results: OrderedDict[str, JobStatus] = OrderedDict()
         self._seq = 0
         self._job_counter = 0
-        #: Optional target-force profile ``profile(t_since_contact_s, target_n) -> target_n`` used
-        #: in contact and grind instead of the constant job target (e.g. a ramp from contact up to
-        #: the target, the paper's "continuous" dataset mode). Its value is clamped to
-        #: ``[0, job target]``, so a profile can never ask for more than the validated target.
-        #: None (default): the job's target from contact on.
-        self.target_force_profile = None
         self._reset_job()
 
     # ================================================================ inputs
@@ -350,14 +344,14 @@ class Controller:
     # ================================================================ internals
 
     def _target_now(self, t_s: float) -> float:
-        """The force target of this period (the job's, or the profile's clamped to it)."""
+        """The force target of this period: the job's, or on its ramp from the contact threshold."""
         target = self.job.target_force_n
-        if self.target_force_profile is None:
+        ramp_s = self.job.ramp_s
+        if ramp_s <= 0.0:
             return target
-        value = float(self.target_force_profile(t_s - self.contact_t, target))
-        if not math.isfinite(value):
-            return target
-        return min(max(value, 0.0), target)
+        start = min(self.settings.contact_threshold_n, target)
+        share = min(1.0, max(0.0, t_s - self.contact_t) / ramp_s)
+        return start + (target - start) * share
 
     def _reset_job(self) -> None:
         self.job: JobPlan | None = None
@@ -492,6 +486,7 @@ class Controller:
             # every event of a job names its set point: a recorder or a viewer that joins late,
             # or never saw the request, still labels the pass (afrg dataset record, telemetry)
             metrics.setdefault("target_force_n", float(self.job.target_force_n))
+            metrics.setdefault("ramp_s", float(self.job.ramp_s))
         return JobStatus(seq=self._seq, t=max(0.0, float(t_s)), job_id=job_id, state=state, reason=reason[:1024],
                          progress=float(min(max(progress, 0.0), 1.0)), metrics=metrics)
 
@@ -524,7 +519,7 @@ class Controller:
             return
         t = np.array(log.t_s)
         target = self.job.target_force_n
-        settle = self.settings.metrics_settle_s
+        settle = self.settings.metrics_settle_s + self.job.ramp_s  # steady state: after the ramp
         for values, sink in ((log.measured_n, self._pass_metrics), (log.feedback_n, self._pass_metrics_feedback)):
             f = np.array(values)
             ok = np.isfinite(f)

@@ -99,6 +99,7 @@ class JobEvents:
 class GrindArgs:
     job: str = "fixed-point"
     target_force_n: float = 0.0  # 0: the controller's configured default
+    ramp_s: float = 0.0  # > 0: the target ramps up from contact over this long
     duration_s: float = 10.0
     feed_rate_m_s: float = 0.002
     length_m: float = 0.05
@@ -133,7 +134,8 @@ def run_grind(settings: RuntimeSettings, args: GrindArgs) -> int:
             request = JobRequest(seq=0, t=0.0, action="status", job_id=args.status)
         else:
             request = JobRequest(seq=0, t=0.0, action="start", job_id=args.job_id, job=args.job,
-                                 target_force_n=args.target_force_n, duration_s=args.duration_s,
+                                 target_force_n=args.target_force_n, ramp_s=args.ramp_s,
+                                 duration_s=args.duration_s,
                                  feed_rate_m_s=args.feed_rate_m_s, length_m=args.length_m,
                                  repetitions=args.repetitions,
                                  points_m=np.array(args.points_m, dtype=float) if args.points_m else None)

@@ -53,6 +53,7 @@ class JobPlan:
     kind: str
     target_force_n: float
     passes: tuple[Pass, ...]
+    ramp_s: float = 0.0  # > 0: the target ramps up from contact over this long (every pass)
 
     @property
     def total_grind_s(self) -> float:
@@ -117,7 +118,11 @@ def plan_job(request: JobRequest, settings: ControllerSettings, job_id: str) -> 
                        for r in range(request.repetitions) for i, p in enumerate(points))
     else:  # the codec only admits JOB_KINDS; guard anyway
         raise JobRefused(f"unknown job kind {request.job!r}")
-    plan = JobPlan(job_id, request.job, f, passes)
+    plan = JobPlan(job_id, request.job, f, passes, request.ramp_s)
+    shortest_s = min(p.grind_s for p in passes)
+    if request.ramp_s > shortest_s:
+        raise JobRefused(f"ramp_s = {request.ramp_s:g} s is longer than a pass grinds ({shortest_s:g} s): "
+                         "the force would never reach its target")
     if plan.total_grind_s > s.max_job_duration_s:
         raise JobRefused(f"the job would grind for {plan.total_grind_s:g} s, more than "
                          f"controller.max_job_duration_s = {s.max_job_duration_s:g} s")

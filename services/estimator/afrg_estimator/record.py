@@ -7,8 +7,8 @@ sends nothing and needs nothing but the keys, so it records the simulated stack 
 * ``audio/raw`` (:class:`AudioChunk`), ``force/measured`` (:class:`Wrench`), ``robot/state``
   (:class:`RobotState`) and, when present (simulator), ``process/truth`` (:class:`ProcessTruth`);
 * ``job/events`` (:class:`JobStatus`): where the passes of a job begin and end, and the pass's
-  set point: the controller puts ``target_force_n`` in the metrics of every event of a job. A
-  pass whose events carry none gets ``target_force_n = NaN``.
+  set point: the controller puts ``target_force_n`` and ``ramp_s`` in the metrics of every event
+  of a job. A pass whose events carry no target gets ``target_force_n = NaN``.
 
 **One trial per pass.** A pass is what the paper's dataset calls a trial: one fixed point in
 contact for ``duration_s`` (a ``fixed-point`` job is one pass, a ``trials`` job one pass per point
@@ -21,9 +21,9 @@ trial and loses only the one in progress. A pass is **written only when it ended
 the next pass began or the job ended ``done``; the last pass of a ``failed`` or ``stopped`` job,
 and a pass still open when the recorder stops, are discarded and counted. A pass without audio
 (no microphone publishing on ``audio/raw``) or without F/T force is skipped with a message: such
-a trial cannot train the estimator. Every trial has ``mode = "intermittent"``: the job API steps
-the target at contact; the paper's continuous ramp is an in-process hook of the controller
-(``Controller.target_force_profile``) that :class:`JobRequest` cannot ask for.
+a trial cannot train the estimator. A trial's ``mode`` is the paper's: ``"continuous"`` when its
+job ramped the target up from contact (``JobRequest.ramp_s`` > 0, ``afrg grind --ramp-s``),
+``"intermittent"`` when the target was stepped at contact.
 
 **Time.** Messages are stored with their own ``t`` (simulation time in lock-step, the
 publisher's monotonic clock in real time), untouched; the arrival time of every audio chunk and
@@ -68,7 +68,6 @@ from afrg_shared.config import ConfigError, RuntimeSettings, section, setting, t
 SERVICE_NAME = "recorder"
 STREAMS = ("audio", "force", "robot", "truth")
 ENDED = ("done", "failed", "stopped")  # a job that ran and is over ("refused" never ran)
-TRIAL_MODE = "intermittent"  # the job API steps the target at contact (see the module docstring)
 _SAFE_NAME = re.compile(r"[^A-Za-z0-9_.-]+")
 
 
@@ -119,6 +118,7 @@ class _Pass:
     clock: dict[str, str]  # per stream: "controller" (its t agrees) or "arrival"
     start_t: float  # the controller's time of the pass start
     target_force_n: float = math.nan  # from the job's events (JobStatus.metrics)
+    ramp_s: float = 0.0  # likewise; > 0: the paper's continuous mode
     end: dict[str, float] | None = None
     end_t: float = math.nan
     close_arrival: float = math.nan
@@ -282,7 +282,8 @@ class LiveRecorder:
         start, clock = self._boundary(status.t)
         target = float(status.metrics.get("target_force_n", math.nan))
         p = _Pass(job.job_id, job.passes, status.reason, start, clock, status.t,
-                  target_force_n=target if target > 0 else math.nan)
+                  target_force_n=target if target > 0 else math.nan,
+                  ramp_s=float(status.metrics.get("ramp_s", 0.0)))
         self._passes.append(p)
         return p
 
@@ -308,9 +309,10 @@ class LiveRecorder:
             self._say(f"pass {p.index} of job {p.job_id!r}: its job events carry no target_force_n: "
                       "target_force_n = NaN")
         meta = {**self.metadata, "source": "afrg dataset record (live cell over Zenoh)", "job_id": p.job_id,
-                "pass_index": p.index, "pass_label": p.label, "pass_start_t_s": p.start_t,
+                "pass_index": p.index, "pass_label": p.label, "pass_start_t_s": p.start_t, "ramp_s": p.ramp_s,
                 "recorder": to_dict(self.settings)}
-        p.writer = self.dataset.begin_trial(self._trial_name(p), mode=TRIAL_MODE, target_force_n=p.target_force_n,
+        mode = "continuous" if p.ramp_s > 0.0 else "intermittent"
+        p.writer = self.dataset.begin_trial(self._trial_name(p), mode=mode, target_force_n=p.target_force_n,
                                             audio_sample_rate_hz=sample_rate_hz,
                                             audio_dtype=self.settings.audio_dtype, metadata=meta)
         p.sample_rate_hz = sample_rate_hz
@@ -559,4 +561,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 __all__ = ["RecordSettings", "RecordConfig", "RecordCounters", "LiveRecorder", "run_record", "format_summary",
-           "main", "TRIAL_MODE"]
+           "main"]

@@ -34,7 +34,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
@@ -151,18 +151,6 @@ def plan_trials(settings: CollectSettings, geometry) -> list[TrialSpec]:
     return specs
 
 
-def ramp_profile(ramp_s: float, start_n: float) -> Callable[[float, float], float]:
-    """Target profile of the continuous mode: linear from ``start_n`` at contact to the target."""
-
-    def profile(t_since_contact_s: float, target_n: float) -> float:
-        if not (t_since_contact_s > 0.0):
-            return min(start_n, target_n)
-        share = min(1.0, t_since_contact_s / ramp_s) if ramp_s > 0 else 1.0
-        return start_n + (target_n - start_n) * share
-
-    return profile
-
-
 # --------------------------------------------------------------------------------------------
 # one trial
 
@@ -216,8 +204,6 @@ def run_trial(spec: TrialSpec, recorder, base_scenario, settings: CollectSetting
     cell = SimulatedCell(scenario, control_rate_hz=rate)
     csettings = controller_settings(settings, controller_base)
     ctl = Controller(csettings, rate)
-    if spec.mode == "continuous":
-        ctl.target_force_profile = ramp_profile(spec.ramp_s, csettings.contact_threshold_n)
 
     def deliver(o, r) -> None:
         ctl.update_robot_state(o.t, r["q"], r["dq"])
@@ -229,12 +215,13 @@ def run_trial(spec: TrialSpec, recorder, base_scenario, settings: CollectSetting
     deliver(obs, r)
     if spec.job == "line":
         request = JobRequest(seq=0, t=obs.t, action="start", job_id=spec.name, job="line",
-                             target_force_n=spec.target_force_n, points_m=np.array([spec.point_m]),
-                             length_m=spec.length_m, feed_rate_m_s=spec.feed_rate_m_s)
+                             target_force_n=spec.target_force_n, ramp_s=spec.ramp_s,
+                             points_m=np.array([spec.point_m]), length_m=spec.length_m,
+                             feed_rate_m_s=spec.feed_rate_m_s)
     else:
         request = JobRequest(seq=0, t=obs.t, action="start", job_id=spec.name, job="fixed-point",
-                             target_force_n=spec.target_force_n, points_m=np.array([spec.point_m]),
-                             duration_s=spec.contact_s)
+                             target_force_n=spec.target_force_n, ramp_s=spec.ramp_s,
+                             points_m=np.array([spec.point_m]), duration_s=spec.contact_s)
     status = ctl.start_job(request, obs.t)
     if status.state == "refused":
         raise CollectError(f"{spec.name}: the controller refused the job: {status.reason}")
@@ -418,4 +405,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 __all__ = ["CollectSettings", "CollectConfig", "TrialSpec", "TrialOutcome", "CollectError", "plan_trials",
-           "ramp_profile", "run_trial", "run_trials", "collect", "main", "SEED_DOMAIN_HELDOUT"]
+           "run_trial", "run_trials", "collect", "main", "SEED_DOMAIN_HELDOUT"]
