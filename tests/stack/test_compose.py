@@ -22,16 +22,22 @@ def compose_binary() -> str:
     return found
 
 
-def rendered(*files: str) -> dict:
+def rendered(*files: str, profiles: tuple[str, ...] = ()) -> dict:
     args = [compose_binary()]
     for f in files:
         args += ["-f", str(ROOT / f)]
+    for profile in profiles:
+        args += ["--profile", profile]
     out = subprocess.run(args + ["config", "--format", "json"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout)
 
 
-@pytest.mark.parametrize("files", [("docker-compose.yml",), ("docker-compose.yml", "docker-compose.host.yml")])
+REAL_CELL = ("docker-compose.yml", "docker-compose.real-cell.yml")
+
+
+@pytest.mark.parametrize("files", [("docker-compose.yml",), ("docker-compose.yml", "docker-compose.host.yml"),
+                                   REAL_CELL])
 def test_compose_files_validate(files):
     args = [compose_binary()]
     for f in files:
@@ -40,10 +46,7 @@ def test_compose_files_validate(files):
     assert out.returncode == 0, out.stderr
 
 
-def test_every_service_has_a_dockerfile_init_and_a_real_afrg_command():
-    config = rendered("docker-compose.yml")
-    services = config["services"]
-    assert {"router", "robot_sim", "audio", "estimator", "controller", "telemetry", "job"} <= set(services)
+def _check_dockerfiles_init_and_commands(services: dict) -> None:
     for name, svc in services.items():
         assert svc.get("init") is True, f"{name}: without init, PID 1 ignores SIGTERM"
         dockerfile = ROOT / svc["build"]["dockerfile"] if "build" in svc else None
@@ -53,6 +56,48 @@ def test_every_service_has_a_dockerfile_init_and_a_real_afrg_command():
         command = svc["command"][0]
         help_run = subprocess.run(afrg_argv(command, "--help"), capture_output=True, text=True, timeout=120)
         assert help_run.returncode == 0, f"{name}: `afrg {command} --help` failed: {help_run.stderr[-500:]}"
+
+
+def test_every_service_has_a_dockerfile_init_and_a_real_afrg_command():
+    services = rendered("docker-compose.yml")["services"]
+    assert {"router", "robot_sim", "audio", "estimator", "controller", "telemetry", "job"} <= set(services)
+    _check_dockerfiles_init_and_commands(services)
+
+
+def test_real_cell_override_runs_robot_ur_instead_of_robot_sim_in_real_time_on_the_host_network():
+    services = rendered(*REAL_CELL, profiles=("job",))["services"]
+    assert "robot_sim" not in services and "robot_ur" in services
+    _check_dockerfiles_init_and_commands(services)
+    for name, svc in services.items():
+        assert svc.get("network_mode") == "host", name  # the arm and the sensor are on the cell's LAN
+        if name != "router":
+            env = svc["environment"]
+            assert env["AFRG_TIME_MODE"] == "realtime", name  # robot_ur refuses lock-step
+            assert env["AFRG_ZENOH_CONNECT"].startswith("tcp/127.0.0.1:"), name
+            assert "robot_sim" not in (svc.get("depends_on") or {}), name
+    assert services["robot_ur"]["build"]["dockerfile"] == "services/robot_ur/Dockerfile"
+    assert [v["target"] for v in services["robot_ur"]["volumes"]] == ["/etc/afrg/cell.toml"]
+    audio = services["audio"]
+    assert audio["command"][:3] == ["audio", "--source", "device:"] and "--publish-raw" in audio["command"]
+    assert audio["build"]["args"]["AUDIO_DEVICE"] == "1"
+    assert any(d["source"] == "/dev/snd" for d in audio["devices"])
+    # no job starts by itself on real hardware
+    assert rendered(*REAL_CELL)["services"].keys() == services.keys() - {"job"}
+
+
+def test_the_cell_file_documented_for_robot_ur_loads_and_runs_real_time(tmp_path):
+    from afrg_robot_ur.config import RobotUrConfig
+    from afrg_shared.config import load_config
+
+    doc = (ROOT / "docs" / "real-cell.md").read_text()
+    section = doc.split("## 3. Configuration", 1)[1]
+    toml_text = section.split("```toml\n", 1)[1].split("```", 1)[0]
+    path = tmp_path / "cell.toml"
+    path.write_text(toml_text)
+    config = load_config(RobotUrConfig, file=path, env={})
+    assert config.time.mode == "realtime"
+    assert config.robot_ur.backend == "rtde" and config.robot_ur.arm.host and config.robot_ur.netft.host
+    config.robot_ur.check_backend()
 
 
 def test_host_override_keeps_every_endpoint_on_loopback():
