@@ -41,6 +41,8 @@ def _check_outputs(out: Path, metrics: dict) -> None:
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     report = (out / "report.md").read_text()
     assert on_disk["command"] in report and f"Seed: {on_disk['seed']}" in report
+    # the model as metrics.json shows it (relative inside the working directory: reports get committed)
+    assert f"model: `{on_disk['model']}` (sha256 {on_disk['model_sha256'][:16]})" in report
     assert "| paper | ours |" in report
 
 

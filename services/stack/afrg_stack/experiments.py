@@ -756,7 +756,7 @@ def run_experiment(name: str, out: Path, cfg: ExperimentConfig, *, seed: int, mo
     (out / "metrics.json").write_text(json.dumps(_finite(metrics), indent=2))
     head = [f"# Experiment: {name}", "",
             f"Command: `{command}`  ",
-            f"Seed: {seed}; backend: {metrics['backend']}; model: `{model}` (sha256 {metrics['model_sha256'][:16]})  ",
+            f"Seed: {seed}; backend: {metrics['backend']}; model: `{metrics['model']}` (sha256 {metrics['model_sha256'][:16]})  ",
             f"Wall time {wall:.0f} s for {metrics['sim_s']:.0f} s simulated ({platform.node()}, "
             f"{platform.processor() or platform.machine()}).", ""]
     (out / "report.md").write_text("\n".join(head + REPORTS[name](metrics, cfg)) + "\n")
@@ -834,7 +834,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.name == "all":
         walls = ", ".join(f"{n} {summary[n]['wall_s']:.0f} s" for n in EXPERIMENTS)
         text = ["# Results: the paper beside this project", "",
-                f"`{command}` (seed {a.seed}, model `{model}`); wall time: {walls}.", "",
+                f"`{command}` (seed {a.seed}, model `{_shown_path(model)}`, sha256 {_sha256(model)[:16]}); "
+                f"wall time: {walls}.", "",
                 *results_table(summary), "", "Details, figures and the reasons for each shortfall: "
                 + ", ".join(f"[{n}]({n}/report.md)" for n in EXPERIMENTS) + "."]
         (a.out / "README.md").write_text("\n".join(text) + "\n")
