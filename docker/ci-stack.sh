@@ -5,6 +5,9 @@
 #   docker/ci-stack.sh            build the images, run the stack, exit with the job's result
 #   docker/ci-stack.sh --smoke    build the images, check each runs `afrg --help` and that the
 #                                 router container answers its health query from the host
+#   docker/ci-stack.sh --real-cell  build the real cell's images (docker-compose.real-cell.yml:
+#                                 robot_ur with ur_rtde, audio with PortAudio) and check each runs
+#                                 `afrg --help`, imports its modules and loads its hardware driver
 #   docker/ci-stack.sh --fresh    ... with a throw-away daemon data root (no image layer cache)
 #
 # Steps: install docker.io/debootstrap if missing (apt), start dockerd on a private socket if no
@@ -25,7 +28,8 @@ for arg in "$@"; do
   case "$arg" in
     --smoke) MODE=smoke ;;
     --fresh) FRESH=1 ;;
-    -h|--help) sed -n '2,19p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    --real-cell) MODE=real-cell ;;
+    -h|--help) sed -n '2,22p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "ci-stack: unknown option $arg (try --help)" >&2; exit 2 ;;
   esac
 done
@@ -89,10 +93,14 @@ compose_cmd() {
 }
 
 compose() {
+  local override=$ROOT/docker-compose.host.yml
+  [ "$MODE" = real-cell ] && override=$ROOT/docker-compose.real-cell.yml  # host network too
   # shellcheck disable=SC2086  # "docker compose" is two words on purpose
-  $COMPOSE -p "$PROJECT" --project-directory "$ROOT" \
-    -f "$ROOT/docker-compose.yml" -f "$ROOT/docker-compose.host.yml" "$@"
+  $COMPOSE -p "$PROJECT" --project-directory "$ROOT" -f "$ROOT/docker-compose.yml" -f "$override" "$@"
 }
+
+# The images the real-cell override adds, and the services that build them.
+REAL_CELL_SERVICES=(robot_ur audio)
 
 free_port() {
   "$PY" -c 'from afrg_shared.procs import free_port; print(free_port())'
@@ -233,7 +241,7 @@ root = Path(sys.argv[1])
 for f in sorted([root / "shared/pyproject.toml", *root.glob("services/*/pyproject.toml")]):
     project = tomllib.loads(f.read_text())["project"]
     print(f.parent.name, sorted(project.get("dependencies", [])), sys.version_info[:2])
-' "$ROOT"; cat "$constraints"; } | sha256sum | cut -c1-16)
+' "$ROOT"; echo "extras: robot_ur[rtde] audio[device]"; cat "$constraints"; } | sha256sum | cut -c1-16)
   local dir=$CACHE/wheels/$key
   if [ ! -f "$dir/.complete" ]; then
     mkdir -p "$dir"
@@ -245,6 +253,8 @@ for f in sorted([root / "shared/pyproject.toml", *root.glob("services/*/pyprojec
       [ -f "$(dirname "$f")/Dockerfile" ] || [ "$(dirname "$f")" = "$ROOT/shared" ] || continue
       packages+=("$(dirname "$f")")
     done
+    # the real cell's hardware drivers (--real-cell builds install them)
+    packages+=("$ROOT/services/robot_ur[rtde]" "$ROOT/services/audio[device]")
     "${pip[@]}" -c "$constraints" "torch==2.13.0" "setuptools>=68" wheel "${packages[@]}" \
       2> >(grep -v "is ignored: it is neither" >&2)
     touch "$dir/.complete"
@@ -258,15 +268,30 @@ for f in sorted([root / "shared/pyproject.toml", *root.glob("services/*/pyprojec
 }
 
 build_images() {
-  compose build >"$WORK/build.log" 2>&1 || { tail -60 "$WORK/build.log"; return 1; }
+  local services=()
+  [ "$MODE" = real-cell ] && services=("${REAL_CELL_SERVICES[@]}")
+  compose build "${services[@]}" >"$WORK/build.log" 2>&1 || { tail -60 "$WORK/build.log"; return 1; }
   grep -E 'Built|naming to' "$WORK/build.log" | sed 's/^/  /' >&2 || true
   docker image prune -f >/dev/null  # the images these tags replaced
   docker builder prune -f --keep-storage 8GB >/dev/null  # the cache data root stays bounded
 }
 
+# The Python driver each real-cell image needs, imported in the image (loads its native library).
+real_cell_driver() {
+  case "$1" in
+    afrg-robot-ur) echo 'import rtde_control, rtde_receive; print("ur_rtde", rtde_control.__name__)' ;;
+    afrg-audio-device) echo 'import sounddevice; print(sounddevice.get_portaudio_version()[1])' ;;
+  esac
+}
+
 smoke_images() {
-  local image
-  for image in $(compose config --images | sort -u); do
+  local image images
+  if [ "$MODE" = real-cell ]; then
+    images=$(compose config --images "${REAL_CELL_SERVICES[@]}" | sort -u)
+  else
+    images=$(compose config --images | sort -u)
+  fi
+  for image in $images; do
     docker run --rm --network host "$image" --help >"$WORK/help.txt" 2>&1 \
       || { cat "$WORK/help.txt"; log "$image: afrg --help failed"; return 1; }
     # `--help` loads commands lazily: import every module to catch a missing system library
@@ -282,6 +307,12 @@ for name in names:
 print(" ".join(sorted(names)), count)
 ' >"$WORK/import.txt" 2>&1 || { cat "$WORK/import.txt"; log "$image: importing its modules failed"; return 1; }
     log "$image: afrg --help lists $(grep -cE '^  [a-z-]+ ' "$WORK/help.txt") commands; imports $(tail -1 "$WORK/import.txt") modules"
+    local driver; driver=$(real_cell_driver "$image")
+    if [ -n "$driver" ]; then
+      docker run --rm --network host --entrypoint python "$image" -c "$driver" >"$WORK/driver.txt" 2>&1 \
+        || { cat "$WORK/driver.txt"; log "$image: its hardware driver does not load"; return 1; }
+      log "$image: driver loads: $(tail -1 "$WORK/driver.txt")"
+    fi
   done
 }
 
@@ -356,6 +387,8 @@ step "compose build" build_images
 if [ "$MODE" = smoke ]; then
   step "images run afrg --help" smoke_images
   step "router answers" smoke_router
+elif [ "$MODE" = real-cell ]; then
+  step "images run afrg --help" smoke_images
 else
   step "stack up + job" run_stack
 fi

@@ -44,12 +44,8 @@ def job_runner_exists() -> bool:
     return run.returncode == 0
 
 
-@pytest.mark.timeout(BUDGET_S + 60)
-def test_compose_stack_runs_in_docker_and_the_job_succeeds(tmp_path):
-    reason = docker_is_possible()
-    if reason:
-        pytest.skip(reason)
-    mode = [] if job_runner_exists() else ["--smoke"]
+def _run_script(mode: list[str], tmp_path: Path) -> tuple[subprocess.CompletedProcess, str]:
+    """Run docker/ci-stack.sh; assert it succeeded. Returns the run and the tail of its output."""
     env = dict(os.environ, AFRG_PYTHON=sys.executable)
     started = time.monotonic()
     run = subprocess.run(["bash", str(SCRIPT), *mode], cwd=ROOT, env=env, capture_output=True, text=True,
@@ -59,6 +55,16 @@ def test_compose_stack_runs_in_docker_and_the_job_succeeds(tmp_path):
     tail = run.stdout[-2000:] + run.stderr[-6000:]
     assert run.returncode == 0, f"docker/ci-stack.sh {' '.join(mode)} failed after {took_s:.0f} s:\n{tail}"
     assert "ci-stack: OK" in run.stderr, tail
+    return run, tail
+
+
+@pytest.mark.timeout(BUDGET_S + 60)
+def test_compose_stack_runs_in_docker_and_the_job_succeeds(tmp_path):
+    reason = docker_is_possible()
+    if reason:
+        pytest.skip(reason)
+    mode = [] if job_runner_exists() else ["--smoke"]
+    run, tail = _run_script(mode, tmp_path)
     if mode:
         assert "router container answers" in run.stderr, tail
         for image in ("afrg-controller", "afrg-robot-sim", "afrg-audio", "afrg-estimator", "afrg-telemetry"):
@@ -66,3 +72,16 @@ def test_compose_stack_runs_in_docker_and_the_job_succeeds(tmp_path):
     else:
         assert "---- job output ----" in run.stdout, tail
     print(run.stdout[-2000:])
+
+
+@pytest.mark.timeout(BUDGET_S + 60)
+def test_real_cell_images_build_and_load_their_hardware_drivers(tmp_path):
+    """docker-compose.real-cell.yml's images: robot_ur with ur_rtde, audio with PortAudio."""
+    reason = docker_is_possible()
+    if reason:
+        pytest.skip(reason)
+    run, tail = _run_script(["--real-cell"], tmp_path)
+    for image in ("afrg-robot-ur", "afrg-audio-device"):
+        assert f"{image}: afrg --help lists" in run.stderr, (image, tail)
+        assert f"{image}: driver loads:" in run.stderr, (image, tail)
+    assert "PortAudio V19" in run.stderr, tail  # the library sounddevice found in the image
