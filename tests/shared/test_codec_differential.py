@@ -682,3 +682,11 @@ def test_float_maps_encode_to_the_bytes_msgpack_writes(metrics):
     msg = JobStatus(seq=1, t=0.0, job_id="j", state="grind", metrics=metrics)
     assert msg.encode() == m._generated(JobStatus)["encode"](msg)
     assert msgpack.unpackb(msg.encode())["metrics"] == metrics
+
+
+@pytest.mark.parametrize("kind", sorted(EXAMPLES))
+def test_decode_any_finds_every_canonical_payloads_class_up_front(kind):
+    # the hint reads the header bytes codec._layout_header writes: a layout change must keep them
+    payload = EXAMPLES[kind].encode()
+    assert payload.startswith(codec._layout_header(TYPES[kind], codec._codec_of(TYPES[kind]).wire))
+    assert m._kind_named_up_front(payload) is TYPES[kind]
