@@ -99,8 +99,10 @@ compose() {
   $COMPOSE -p "$PROJECT" --project-directory "$ROOT" -f "$ROOT/docker-compose.yml" -f "$override" "$@"
 }
 
-# The images the real-cell override adds, and the services that build them.
-REAL_CELL_SERVICES=(robot_ur audio)
+# The services this mode builds and checks (none named: all of them). --real-cell: the two
+# whose images the real-cell override adds.
+MODE_SERVICES=()
+[ "$MODE" = real-cell ] && MODE_SERVICES=(robot_ur audio)
 
 free_port() {
   "$PY" -c 'from afrg_shared.procs import free_port; print(free_port())'
@@ -268,9 +270,7 @@ for f in sorted([root / "shared/pyproject.toml", *root.glob("services/*/pyprojec
 }
 
 build_images() {
-  local services=()
-  [ "$MODE" = real-cell ] && services=("${REAL_CELL_SERVICES[@]}")
-  compose build "${services[@]}" >"$WORK/build.log" 2>&1 || { tail -60 "$WORK/build.log"; return 1; }
+  compose build "${MODE_SERVICES[@]}" >"$WORK/build.log" 2>&1 || { tail -60 "$WORK/build.log"; return 1; }
   grep -E 'Built|naming to' "$WORK/build.log" | sed 's/^/  /' >&2 || true
   docker image prune -f >/dev/null  # the images these tags replaced
   docker builder prune -f --keep-storage 8GB >/dev/null  # the cache data root stays bounded
@@ -285,13 +285,8 @@ real_cell_driver() {
 }
 
 smoke_images() {
-  local image images
-  if [ "$MODE" = real-cell ]; then
-    images=$(compose config --images "${REAL_CELL_SERVICES[@]}" | sort -u)
-  else
-    images=$(compose config --images | sort -u)
-  fi
-  for image in $images; do
+  local image
+  for image in $(compose config --images "${MODE_SERVICES[@]}" | sort -u); do
     docker run --rm --network host "$image" --help >"$WORK/help.txt" 2>&1 \
       || { cat "$WORK/help.txt"; log "$image: afrg --help failed"; return 1; }
     # `--help` loads commands lazily: import every module to catch a missing system library

@@ -108,10 +108,10 @@ class Observer:
             sub.undeclare()
 
 
-def summarize(obs: Observer, job_id: str, final: JobStatus) -> dict:
+def summarize(obs: Observer, final: JobStatus) -> dict:
     rate = obs.rate_hz
     with obs.lock:
-        events = [e for e in obs.events if e.job_id == job_id]
+        events = list(obs.events)  # JobEvents hands over this job's events only
         truth = list(obs.truth)
         estimates = list(obs.estimates)
     fault_tick = None
@@ -165,18 +165,14 @@ def run(args) -> int:
                              feed_rate_m_s=args.feed_rate_m_s, points_m=[args.point_m])
         with obs.lock:
             obs.recording = True
-        while True:
-            try:
-                reply = request_job(session, keys, request, ready_timeout_s=max(0.0, deadline - time.monotonic()))
-            except JobClientError as exc:
-                emit(event="no_controller", reason=str(exc))
-                return 3
-            if reply.state != "refused" or "no current" not in reply.reason or time.monotonic() > deadline:
-                break
-            time.sleep(0.2)  # the inputs are still coming back: ask again
+        try:  # asks again while the controller refuses for lack of current inputs, up to the deadline
+            reply = request_job(session, keys, request, ready_timeout_s=max(0.0, deadline - time.monotonic()))
+        except JobClientError as exc:
+            emit(event="no_controller", reason=str(exc))
+            return 3
         emit(event="submitted", state=reply.state, reason=reply.reason, tick=round(reply.t * args.rate_hz))
         if reply.state in FINAL:
-            emit(event="final", **summarize(obs, args.job_id, reply))
+            emit(event="final", **summarize(obs, reply))
             return 0
 
         def on_event(e: JobStatus) -> None:
@@ -191,7 +187,7 @@ def run(args) -> int:
             emit(event="timeout", after_s=args.timeout_s)
             return 3
         time.sleep(0.3)  # the truth of the last ticks is still on its way
-        emit(event="final", **summarize(obs, args.job_id, final))
+        emit(event="final", **summarize(obs, final))
         return 0
     finally:
         try:
