@@ -2,18 +2,21 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from afrg_estimator.dataset import iter_trials, read_trial
 from afrg_shared.procs import afrg_argv
-from afrg_stack.collect import CollectError, CollectSettings, collect, plan_trials
+from afrg_stack.collect import (TRAINING_UNIT_LIMIT, UNIT_FIELDS, CollectError, CollectSettings, collect,
+                                plan_trials)
 
 SHORT = dict(total_s=4.0, trial_s=1.0, targets_n=(2.0, 4.0), workers=1)
 
@@ -128,3 +131,82 @@ def test_collect_is_reachable_from_the_estimators_dataset_command(tmp_path):
     bad = subprocess.run(afrg_argv("dataset", "collect", "--out", str(tmp_path / "x"),
                                    "--set", "dataset.trial_s=0"), capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "trial_s" in bad.stderr
+
+
+REALISTIC = Path(__file__).resolve().parents[2] / "services" / "robot_sim" / "scenarios" / "aa6061_realistic.toml"
+
+
+def test_the_randomized_plan_draws_each_trials_units_from_the_ranges_and_keeps_the_papers_trials():
+    from afrg_shared.cell import CellGeometry
+
+    paper = plan_trials(CollectSettings(), CellGeometry())
+    settings = CollectSettings(protocol="randomized")
+    randomized = plan_trials(settings, CellGeometry())
+    assert all(not s.units() for s in paper)  # one setup: the base scenario's units
+    # the same points, seeds and conditions: only the units are added
+    strip = {name: None for name in UNIT_FIELDS}
+    assert [dataclasses.replace(s, **strip) for s in randomized] == paper
+    for s in randomized:
+        assert settings.tool_units[0] <= s.tool_unit <= settings.tool_units[1]
+        assert settings.disc_units[0] <= s.disc_unit <= settings.disc_units[1]
+        assert settings.mic_mounts[0] <= s.mic_mount <= settings.mic_mounts[1]
+        assert settings.supply_voltage_ratio[0] <= s.supply_voltage_ratio <= settings.supply_voltage_ratio[1]
+        assert s.factory in settings.factories
+    # every unit of the ranges is used (70 trials over 4 tools, 16 discs, 4 mounts)
+    assert {s.tool_unit for s in randomized} == set(range(4))
+    assert len({s.disc_unit for s in randomized}) >= 14
+    assert {s.factory for s in randomized} == set(settings.factories)
+
+
+def test_randomized_held_out_trials_never_use_a_training_unit():
+    from afrg_robot_sim.cell import Scenario
+    from afrg_stack.heldout import HeldoutSettings, plan_heldout
+
+    train = CollectSettings(protocol="randomized")
+    specs = plan_heldout(HeldoutSettings(units="randomized"), Scenario(), seed=5)
+    for s in specs:
+        assert min(s.tool_unit, s.disc_unit, s.mic_mount) >= TRAINING_UNIT_LIMIT > train.disc_units[1]
+        assert train.supply_voltage_ratio[0] <= s.supply_voltage_ratio <= train.supply_voltage_ratio[1]
+    assert len({s.tool_unit for s in specs}) == len(specs)  # a fresh tool for every trial
+    assert all(not s.units() for s in plan_heldout(HeldoutSettings(), Scenario(), seed=5))
+
+
+@pytest.mark.parametrize("field, value", [("tool_units", "[3, 1]"), ("supply_voltage_ratio", "[1.0]"),
+                                          ("factories", "[]"), ("protocol", '"mixed"')])
+def test_a_bad_protocol_setting_is_refused_naming_the_field(field, value):
+    from afrg_shared.config import ConfigError, load_config
+    from afrg_stack.collect import CollectConfig
+
+    with pytest.raises(ConfigError, match=f"dataset.{field}"):
+        load_config(CollectConfig, overrides=[f"dataset.{field}={value}"])
+
+
+def test_a_randomized_collection_records_its_units_and_the_model_trained_on_it_records_the_collection(tmp_path):
+    from afrg_estimator.cli import _run_train
+    from afrg_estimator.evaluate import evaluate_dataset
+    from afrg_estimator.modelfile import load_model
+    from afrg_robot_sim import code_fingerprint
+
+    out = tmp_path / "ds"
+    settings = CollectSettings(protocol="randomized", **SHORT)
+    collect(out, settings, scenario_path=REALISTIC, progress=False)
+    manifest = json.loads((out / "collect.json").read_text())
+    assert manifest["settings"]["protocol"] == "randomized" and manifest["simulator"] == code_fingerprint()
+    assert set(manifest["units"]) == set(manifest["trials"])
+    for t in iter_trials(out):
+        units = manifest["units"][t.name]
+        assert {k: t.metadata["scenario"][k] for k in units} == units  # the cell really had these units
+        assert t.metadata["scenario"]["effects"]["enabled"] is True
+    # the other protocol on the same directory is another dataset: refused
+    with pytest.raises(CollectError, match="other settings"):
+        collect(out, CollectSettings(**SHORT), scenario_path=REALISTIC, progress=False)
+
+    model = tmp_path / "m.pt"
+    assert _run_train(["--dataset", str(out), "--out", str(model), "--free-speed", "--no-progress", "--threads", "1",
+                       "--set", "train.epochs=1", "--set", "train.stack_stride=20"]) == 0
+    meta = load_model(model).metadata
+    assert meta["dataset_manifest"] == manifest  # protocol, seed, units, simulator version
+    assert meta["free_speed"]["correct"] is True
+    # evaluated with the encoding it was trained on, without being told
+    summary = evaluate_dataset(model, out, tmp_path / "eval", plots=False)
+    assert summary["free_speed"]["correct"] is True and summary["free_speeds_hz"]

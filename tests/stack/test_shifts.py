@@ -44,7 +44,7 @@ def test_a_suite_writes_its_table_json_and_plot_with_both_encodings(tmp_path, mo
 
 @pytest.mark.parametrize("argv, message", [
     (["--shift", "weather"], "is not one of"),
-    (["--shift", "supply", "--dataset", "somewhere"], "takes neither --dataset nor --scenario"),
+    (["--shift", "supply", "--dataset", "somewhere"], "takes no --dataset"),
 ])
 def test_the_cli_refuses_an_unknown_suite_or_a_dataset(tmp_path, capsys, argv, message):
     assert _run_evaluate(["--out", str(tmp_path), *argv]) == 2

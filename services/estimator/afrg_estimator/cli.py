@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from afrg_shared.cli import Command, config_from_args, service_parser
-from afrg_shared.config import ConfigError, load_config
+from afrg_shared.config import ConfigError, load_config, to_dict
 
 
 def _toml_str(value: str) -> str:
@@ -63,6 +63,9 @@ def _run_train(argv: list[str]) -> int:
     parser.add_argument("--f-start-hz", type=float, default=250.0, help="first PSD bin (Hz); default 250")
     parser.add_argument("--n-bins", type=int, default=35, help="PSD bins; default 35")
     parser.add_argument("--stack-len", type=int, default=40, help="frames per stack (n); default 40")
+    parser.add_argument("--free-speed", action="store_true",
+                        help="train on frames relative to each trial's free-running tool speed (audio.free_speed "
+                             "with correct = true); the model then wants that encoding live (docs/audio.md)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     overrides = list(args.set)
@@ -76,7 +79,8 @@ def _run_train(argv: list[str]) -> int:
 
     from .dataset import DatasetError, trial_files, read_trial
     from .modelfile import ModelFileError
-    from .train import dataset_free_speed_hz, stacks_from_dataset, train_and_save
+    from .modelfile import FREE_SPEED_KEY
+    from .train import dataset_free_speed_hz, dataset_manifest, stacks_from_dataset, train_and_save
 
     try:
         from afrg_audio.encoder import EncoderSettings
@@ -88,17 +92,29 @@ def _run_train(argv: list[str]) -> int:
         encoder = EncoderSettings(sample_rate_hz=first.audio_sample_rate_hz, window_s=args.window_s,
                                   control_rate_hz=args.control_rate_hz, f_start_hz=args.f_start_hz,
                                   n_bins=args.n_bins)
-        stacks = stacks_from_dataset(args.dataset, encoder, args.stack_len)
+        referenced = None
+        if args.free_speed:
+            from afrg_audio.free_speed import FreeSpeedSettings
+
+            referenced = FreeSpeedSettings(measure=True, correct=True)
+        stacks = stacks_from_dataset(args.dataset, encoder, args.stack_len, referenced)
         print(f"afrg train: {len(stacks)} stacks from {len(stacks.trial_names)} trials", file=sys.stderr)
         free_hz = dataset_free_speed_hz(args.dataset, encoder)
+        extra = {"dataset_path": str(args.dataset), "free_speed_hz": free_hz,
+                 "dataset_manifest": dataset_manifest(args.dataset)}
+        if referenced is not None:
+            extra[FREE_SPEED_KEY] = to_dict(referenced)
         path, result = train_and_save(stacks, args.out, encoder, config.train, progress=not args.no_progress,
-                                      extra_metadata={"dataset_path": str(args.dataset), "free_speed_hz": free_hz})
+                                      extra_metadata=extra)
     except (DatasetError, ModelFileError, ValueError) as exc:
         print(f"afrg train: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {path}: train loss {result.final_train_loss:.4f}, val loss {result.final_val_loss:.4f} "
           f"(z-scored MSE), {result.seconds:.1f} s")
-    if free_hz is not None:
+    if referenced is not None:
+        print(f"trained on frames relative to the free speed (nominal {referenced.nominal_hz:.2f} Hz): run it with "
+              "audio.free_speed.measure = correct = true (afrg up --free-speed); afrg evaluate does so by itself")
+    elif free_hz is not None:
         print(f"the training cell's free-running speed: {free_hz:.2f} Hz (metadata free_speed_hz; to encode "
               f"relative to it, set audio.free_speed.nominal_hz = {free_hz:.2f})")
     return 0
@@ -200,7 +216,8 @@ def _run_evaluate(argv: list[str]) -> int:
     parser.add_argument("--seed", type=int, help="seed of the simulated held-out trials (default 0)")
     parser.add_argument("--set", metavar="FIELD=VALUE", action="append", default=[],
                         help="simulated trials, e.g. --set heldout.line_s=30 --set heldout.points_per_level=2")
-    parser.add_argument("--shift", metavar="SUITE", help="held-out trials on shifted cells: supply | tool | drift | all "
+    parser.add_argument("--shift", metavar="SUITE", help="held-out trials on shifted cells: supply | tool | drift | disc | mount | factory | "
+                        "material | wear | clock | all "
                         "(shifts.json, shifts.png; with --free-speed both encodings side by side)")
     parser.add_argument("--free-speed", action="store_true",
                         help="encode the frames relative to the tool's free-running speed, measured in each "
@@ -220,15 +237,15 @@ def _run_evaluate(argv: list[str]) -> int:
         print("afrg evaluate: no --model given and no shipped model is installed", file=sys.stderr)
         return 2
     if args.shift:
-        if args.dataset or args.scenario:
-            print("afrg evaluate: --shift simulates its own cells; it takes neither --dataset nor --scenario",
-                  file=sys.stderr)
+        if args.dataset:
+            print("afrg evaluate: --shift simulates its own cells; it takes no --dataset (--scenario is its "
+                  "nominal cell)", file=sys.stderr)
             return 2
         module = _stack_module("shifts", "afrg evaluate --shift (simulated shifted cells)")
         if module is None:
             return 2
         return int(module.main(args.shift, model_path=str(model), out=args.out, seed=args.seed, argv=args.set,
-                               free_speed=free_speed))
+                               free_speed=free_speed, scenario=args.scenario))
     if not args.dataset:
         module = _stack_module("heldout", "afrg evaluate without --dataset (simulated held-out trials)")
         if module is None:

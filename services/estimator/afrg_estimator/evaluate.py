@@ -245,6 +245,14 @@ def summarise(pairs: Pairs, main: str = "psdregnet", baseline: str = "baseline",
     return out
 
 
+def model_free_speed(bundle):
+    """The ``FreeSpeedSettings`` a model trained with ``afrg train --free-speed`` wants, or None."""
+    from afrg_audio.free_speed import FreeSpeedSettings
+    from afrg_shared.config import load_config
+
+    return None if bundle.free_speed is None else load_config(FreeSpeedSettings, data=bundle.free_speed, env={})
+
+
 def evaluate_dataset(model_path: str | os.PathLike, dataset_path: str | os.PathLike, out_dir: str | os.PathLike,
                      *, plots: bool = True, free_speed=None, min_confidence: float = DEFAULT_MIN_CONFIDENCE) -> dict:
     """Evaluate a model file's PSDRegNet and baseline on a recorded held-out dataset; with
@@ -258,6 +266,8 @@ def evaluate_dataset(model_path: str | os.PathLike, dataset_path: str | os.PathL
 
     bundle = load_model(model_path)
     settings = EncoderSettings.from_dict(bundle.encoder_settings)
+    if free_speed is None and bundle.free_speed is not None:
+        free_speed = model_free_speed(bundle)  # the encoding the model was trained on
     # ungated: every full-stack frame is a pair, its confidence reported beside
     estimators = {"psdregnet": make_estimator("psdregnet", bundle, min_confidence=0.0)}
     if bundle.baseline:

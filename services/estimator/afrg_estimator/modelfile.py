@@ -12,7 +12,12 @@ Contents (``format = "afrg-estimator-model"``, ``format_version = 1``)::
                        ``confidence``: the training frames' peak-frequency range and per-bin
                        statistics the estimate confidence uses (afrg_estimator.confidence;
                        absent from older files such as the shipped model, which fall back to
-                       their baseline's fitted frequency range)
+                       their baseline's fitted frequency range);
+                       ``free_speed``: present when the frames were encoded relative to the
+                       tool's free-running speed (``afrg train --free-speed``), the
+                       ``FreeSpeedSettings`` they were encoded with;
+                       ``dataset_manifest``: the collection's ``collect.json`` (protocol, seed,
+                       units per trial, simulator code version), when there was one
 
 ``weights_only=True`` restricts unpickling to tensors and plain containers, so loading a model
 file cannot execute code. A model trained with other encoder settings than the running
@@ -34,6 +39,8 @@ from .model import PSDRegNet
 
 FORMAT_NAME = "afrg-estimator-model"
 FORMAT_VERSION = 1
+#: metadata key of the free-speed encoding a model was trained on (absent: plain frames)
+FREE_SPEED_KEY = "free_speed"
 
 
 #: The model shipped with the package (package data), trained as docs/estimator.md describes.
@@ -86,6 +93,12 @@ class ModelBundle:
     baseline: dict | None = None
     metadata: dict = field(default_factory=dict)
     path: Path | None = None
+
+    @property
+    def free_speed(self) -> dict | None:
+        """The free-speed settings the training frames were encoded with, or None (plain PSD)."""
+        value = self.metadata.get(FREE_SPEED_KEY)
+        return dict(value) if isinstance(value, Mapping) else None
 
 
 def save_model(path: str | os.PathLike, net: PSDRegNet, *, label_mean_n: float, label_std_n: float,

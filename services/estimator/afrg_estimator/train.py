@@ -273,14 +273,29 @@ def dataset_free_speed_hz(dataset_path: str | os.PathLike, encoder_settings: Any
     return float(np.median(measured)) if measured else None
 
 
-def stacks_from_dataset(dataset_path: str | os.PathLike, encoder_settings: Any, stack_len: int) -> StackSet:
-    """Frames of every complete trial through the audio service's encoder, then stacks."""
+def dataset_manifest(dataset_path: str | os.PathLike) -> dict | None:
+    """The collection's ``collect.json`` (protocol, seed, units, simulator code version) for the
+    model file, or None for a dataset without one (a real recording, a single trial file)."""
+    import json
+
+    file = Path(dataset_path) / "collect.json"
+    try:
+        return json.loads(file.read_text()) if file.is_file() else None
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def stacks_from_dataset(dataset_path: str | os.PathLike, encoder_settings: Any, stack_len: int,
+                        free_speed: Any = None) -> StackSet:
+    """Frames of every complete trial through the audio service's encoder, then stacks; with
+    ``free_speed`` (``FreeSpeedSettings``) each trial's frames are relative to its own tool's
+    free-running speed, as the audio service encodes them live with ``correct = true``."""
     from .dataset import iter_trials, trial_frames
     from .stacks import build_stacks
 
     trials, names = [], []
     for trial in iter_trials(dataset_path):
-        trials.append(trial_frames(trial, encoder_settings))
+        trials.append(trial_frames(trial, encoder_settings, free_speed))
         names.append(trial.name)
     return build_stacks(trials, stack_len=stack_len, names=names)
 

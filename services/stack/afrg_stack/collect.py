@@ -38,9 +38,14 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from afrg_robot_sim.scenario import FACTORY_PROFILES
 from afrg_shared.config import ConfigError, check_settings, load_config, section, setting, to_dict
 
 COLLECT_MANIFEST = "collect.json"
+PROTOCOLS = ("paper", "randomized")
+#: Unit indices below this are the training units' domain; held-out trials draw theirs at or above it.
+TRAINING_UNIT_LIMIT = 1_000_000
+
 #: SeedSequence spawn-key domains: training trials and held-out trials never share a seed.
 SEED_DOMAIN_TRAIN = 0
 SEED_DOMAIN_HELDOUT = 1
@@ -70,8 +75,27 @@ class CollectSettings:
     force_limit_n: float = setting(9.0, lo=1.0, hi=12.0, help="controller hard limit while collecting")
     transit_speed_m_s: float = setting(0.1, lo=0.001, hi=0.2, help="faster transit: less time not recorded")
     safe_height_m: float = setting(0.005, lo=0.003, hi=0.05, help="transit height above the top")
+    # the protocol: "paper" = one setup, the base scenario's units (the paper's 1400 s); "randomized" =
+    # every trial draws its units from the ranges below (REALISM.md, scenario contract)
+    protocol: str = setting("paper", choices=PROTOCOLS, help="paper: one setup; randomized: units drawn per trial")
+    tool_units: tuple[int, ...] = setting((0, 3), lo=0, hi=TRAINING_UNIT_LIMIT - 1,
+                                          help="randomized: tool unit indices, range [lo, hi] inclusive")
+    disc_units: tuple[int, ...] = setting((0, 15), lo=0, hi=TRAINING_UNIT_LIMIT - 1,
+                                          help="randomized: disc unit indices, range [lo, hi] inclusive")
+    mic_mounts: tuple[int, ...] = setting((0, 3), lo=0, hi=TRAINING_UNIT_LIMIT - 1,
+                                          help="randomized: mic mount indices, range [lo, hi] inclusive")
+    supply_voltage_ratio: tuple[float, ...] = setting((0.97, 1.03), lo=0.80, hi=1.15,
+                                                      help="randomized: mains / nominal, range (lo, hi)")
+    factories: tuple[str, ...] = setting(("workshop", "factory"), choices=FACTORY_PROFILES,
+                                         help="randomized: ambient profiles drawn from")
 
     def __post_init__(self) -> None:
+        for name in ("tool_units", "disc_units", "mic_mounts", "supply_voltage_ratio"):
+            lo_hi = getattr(self, name)
+            if len(lo_hi) != 2 or lo_hi[0] > lo_hi[1]:
+                raise ConfigError(f"dataset.{name} = {list(lo_hi)} must be a range [lo, hi] with lo <= hi")
+        if not self.factories:
+            raise ConfigError("dataset.factories must not be empty")
         for name in ("disc_sharpness", "ambient_noise_db", "mic_gain_db"):
             lo_hi = getattr(self, name)
             if len(lo_hi) != 2 or lo_hi[0] > lo_hi[1]:
@@ -105,6 +129,20 @@ class TrialSpec:
     ramp_s: float = 0.0  # continuous: ramp duration from contact to the target
     length_m: float = 0.0  # line
     feed_rate_m_s: float = 0.0  # line
+    # the units of the trial's cell; None = the base scenario's (the paper protocol: one setup)
+    tool_unit: int | None = None
+    disc_unit: int | None = None
+    mic_mount: int | None = None
+    supply_voltage_ratio: float | None = None
+    factory: str | None = None
+
+    def units(self) -> dict:
+        """The scenario fields this trial sets beyond the base scenario's."""
+        return {name: getattr(self, name) for name in UNIT_FIELDS if getattr(self, name) is not None}
+
+
+#: The scenario fields a randomized trial draws (TrialSpec.units).
+UNIT_FIELDS = ("tool_unit", "disc_unit", "mic_mount", "supply_voltage_ratio", "factory")
 
 
 @dataclass
@@ -147,8 +185,24 @@ def plan_trials(settings: CollectSettings, geometry) -> list[TrialSpec]:
             contact_s=round(contact_s, 6), point_m=round(float(rng.uniform(lo, hi)), 6),
             scenario_seed=int(rng.integers(0, 2**31 - 1)), disc_sharpness=draw(settings.disc_sharpness),
             ambient_noise_db=draw(settings.ambient_noise_db), mic_gain_db=draw(settings.mic_gain_db),
-            ramp_s=round(settings.ramp_fraction * contact_s, 6) if mode == "continuous" else 0.0))
+            ramp_s=round(settings.ramp_fraction * contact_s, 6) if mode == "continuous" else 0.0,
+            # drawn after the paper protocol's draws, so its trials do not change with the protocol
+            **(draw_units(rng, settings) if settings.protocol == "randomized" else {})))
     return specs
+
+
+def draw_units(rng: np.random.Generator, settings: CollectSettings, *, unit_offset: int = 0) -> dict:
+    """One randomized trial's units from the collection's ranges; ``unit_offset`` moves the unit
+    indices into another domain (held-out trials: ``TRAINING_UNIT_LIMIT``, never a training unit)."""
+    def unit(lo_hi) -> int:
+        if unit_offset:  # a fresh unit from the same spread (units are drawn per index)
+            return int(unit_offset + rng.integers(0, TRAINING_UNIT_LIMIT))
+        return int(rng.integers(lo_hi[0], lo_hi[1] + 1))
+
+    return {"tool_unit": unit(settings.tool_units), "disc_unit": unit(settings.disc_units),
+            "mic_mount": unit(settings.mic_mounts),
+            "supply_voltage_ratio": round(float(rng.uniform(*settings.supply_voltage_ratio)), 6),
+            "factory": str(settings.factories[int(rng.integers(0, len(settings.factories)))])}
 
 
 # --------------------------------------------------------------------------------------------
@@ -165,9 +219,10 @@ def require_ft_sensor(scenario, where: str = "the scenario") -> None:
 
 
 def trial_scenario(base, spec: TrialSpec):
-    """The base scenario with the trial's seed and acoustic/disc conditions."""
+    """The base scenario with the trial's seed, acoustic/disc conditions and units."""
     return dataclasses.replace(base, seed=spec.scenario_seed, disc_sharpness=spec.disc_sharpness,
-                               ambient_noise_db=spec.ambient_noise_db, mic_gain_db=spec.mic_gain_db)
+                               ambient_noise_db=spec.ambient_noise_db, mic_gain_db=spec.mic_gain_db,
+                               **spec.units())
 
 
 def controller_settings(settings: CollectSettings, base=None):
@@ -332,7 +387,8 @@ def _manifest(settings: CollectSettings, base_scenario, specs: Sequence[TrialSpe
     from afrg_robot_sim import code_fingerprint
     # the simulator's code: a directory collected by older physics is refused, not reused
     return {"format": "afrg-collect", "simulator": code_fingerprint(), "settings": s,
-            "base_scenario": to_dict(base_scenario), "trials": [sp.name for sp in specs]}
+            "base_scenario": to_dict(base_scenario), "trials": [sp.name for sp in specs],
+            "units": {sp.name: sp.units() for sp in specs if sp.units()}}
 
 
 def check_or_write_manifest(path: Path, manifest: dict) -> None:
@@ -403,12 +459,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--total-s", type=float, help="shortcut for --set dataset.total_s=S")
     p.add_argument("--seed", type=int, help="shortcut for --set dataset.seed=N")
     p.add_argument("--workers", type=int, help="shortcut for --set dataset.workers=N")
+    p.add_argument("--protocol", choices=PROTOCOLS,
+                   help="paper: one setup (the base scenario's units); randomized: tool, disc, mount, mains "
+                        "and ambient profile drawn per trial from dataset.tool_units ... (docs/estimator.md)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     overrides = list(a.set)
     for name, value in (("total_s", a.total_s), ("seed", a.seed), ("workers", a.workers)):
         if value is not None:
             overrides.append(f"dataset.{name}={value}")
+    if a.protocol is not None:
+        overrides.append(f'dataset.protocol="{a.protocol}"')
     from afrg_estimator.dataset import DatasetError
 
     try:
@@ -425,4 +486,5 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 __all__ = ["CollectSettings", "CollectConfig", "TrialSpec", "TrialOutcome", "CollectError", "plan_trials",
+           "draw_units", "PROTOCOLS", "TRAINING_UNIT_LIMIT", "UNIT_FIELDS",
            "run_trial", "run_trials", "collect", "main", "SEED_DOMAIN_HELDOUT", "require_ft_sensor"]

@@ -22,8 +22,8 @@ import numpy as np
 
 from afrg_shared.config import ConfigError, load_config, section, setting
 
-from .collect import (SEED_DOMAIN_HELDOUT, CollectError, CollectSettings, TrialSpec, check_or_write_manifest,
-                      edge_range_m, load_base_scenario, run_trials)
+from .collect import (SEED_DOMAIN_HELDOUT, TRAINING_UNIT_LIMIT, CollectError, CollectSettings, TrialSpec,
+                      check_or_write_manifest, draw_units, edge_range_m, load_base_scenario, run_trials)
 
 
 @dataclass(frozen=True)
@@ -37,6 +37,10 @@ class HeldoutSettings:
     point_margin_m: float = setting(0.004, lo=0.001, hi=0.05)
     control_rate_hz: float = setting(100.0, lo=10.0, hi=1000.0)
     workers: int = setting(2, lo=1, hi=64)
+    units: str = setting("base", choices=("base", "randomized"),
+                         help="base: the base scenario's units; randomized: every trial a fresh tool, disc "
+                              "and mount (never a training unit), supply and profile from the randomized "
+                              "collection's ranges")
 
 
 @dataclass(frozen=True)
@@ -64,6 +68,8 @@ def plan_heldout(settings: HeldoutSettings, base_scenario, seed: int) -> list[Tr
                           point_m=round(point, 6), scenario_seed=int(rng.integers(0, 2**31 - 1)),
                           disc_sharpness=base_scenario.disc_sharpness,
                           ambient_noise_db=base_scenario.ambient_noise_db, mic_gain_db=base_scenario.mic_gain_db)
+            if settings.units == "randomized":
+                common.update(draw_units(rng, CollectSettings(), unit_offset=TRAINING_UNIT_LIMIT))
             if job == "line":
                 length = hi - lo
                 specs.append(TrialSpec(contact_s=settings.line_s, length_m=round(length, 6),

@@ -8,13 +8,24 @@ with ``free_speed`` a second column encodes the frames relative to the tool's fr
 also has PSDRegNet's mean confidence and the fraction of its pairs below ``min_confidence``
 (docs/estimator.md, "Confidence"): does the confidence fall where the error grows?
 
-Suites (the others REALISM.md lists wait on the honest-results work):
+Suites, each on held-out units and values no training collection uses (the randomized
+collection draws tool/disc units 0-3/0-15, mounts 0-3, mains 0.97-1.03, profiles workshop and
+factory, sharpness 0.85-1, AA6061):
 
 * ``supply``: mains 3 % and 5 % low and high (no-load speed ~ V, stall torque ~ V^2);
-* ``tool``: three tool units drawn from the unit spread, indices 1001-1003, never a training unit
-  (only ``effects.tool_variation`` on, so nothing else differs);
-* ``drift``: the mains drifting and sagging and the winding heating up during the trials (those
-  three effects only): what a reference taken before the pass cannot follow.
+* ``tool``: three tool units 1001-1003 drawn from the unit spread;
+* ``drift``: the mains drifting and sagging and the winding heating up during the trials:
+  what a reference taken before the pass cannot follow;
+* ``disc``: three disc units 1001-1003 (mu, wear constant, run-out, radius, break-in);
+* ``mount``: three microphone mounts 1001-1003 (structural modes, mic chain);
+* ``factory``: the profiles no collection draws (quiet, heavy) and heavy at 95 dB;
+* ``material``: SUS304 instead of AA6061;
+* ``wear``: disc sharpness 0.7, 0.5, 0.3;
+* ``clock``: the audio clock's offset up to 30 and 60 ms and skew of 100 and 200 ppm.
+
+On the deterministic cell (the default base) a level switches on only the effects it needs
+(``effects``), so nothing else differs; on a realistic base (``--scenario`` with
+``[effects] enabled = true``) every effect stays on and only the level's fields change.
 """
 
 from __future__ import annotations
@@ -34,31 +45,53 @@ SUITES: dict[str, list[tuple[str, dict]]] = {
     "supply": [(f"mains {p:+d} %", {"supply_voltage_ratio": 1.0 + p / 100.0}) for p in (-5, -3, 3, 5)],
     "tool": [(f"tool unit {k}", {"tool_unit": k, "effects": ("tool_variation",)}) for k in (1001, 1002, 1003)],
     "drift": [("mains drift, sags, heating", {"effects": ("supply_drift", "supply_sags", "motor_heating")})],
+    "disc": [(f"disc unit {k}", {"disc_unit": k, "effects": ("disc_variation", "radius_shrink", "break_in", "runout",
+                                                            "rotation_sources")}) for k in (1001, 1002, 1003)],
+    "mount": [(f"mic mount {k}", {"mic_mount": k, "effects": ("mount_modes", "mic_chain")})
+              for k in (1001, 1002, 1003)],
+    "factory": [(name, {"factory": profile, "ambient_noise_db": db,
+                        "effects": ("factory_profile", "second_tool", "compressor")})
+                for name, profile, db in (("profile quiet", "quiet", 85.0), ("profile heavy", "heavy", 85.0),
+                                          ("profile heavy 95 dB", "heavy", 95.0))],
+    "material": [("SUS304", {"material": "sus304"})],
+    "wear": [(f"sharpness {s:g}", {"disc_sharpness": s}) for s in (0.7, 0.5, 0.3)],
+    "clock": [(f"clock {ms} ms, {ppm} ppm", {"audio_clock": {"max_offset_s": ms / 1000.0, "skew_sigma_ppm": ppm,
+                                                             "skew_limit_ppm": ppm},
+                                            "effects": ("clock_offset",)})
+              for ms, ppm in ((30, 100), (60, 200))],
 }
 
 
 def level_scenario(base, fields: dict):
-    """The base scenario with a level's fields (``effects`` names the only effects switched on)."""
+    """The base scenario with a level's fields. On the deterministic cell ``effects`` names the
+    only effects switched on; on a realistic base (effects enabled) every effect stays as it is.
+    A mapping value replaces fields of that scenario section (``audio_clock``)."""
     from afrg_robot_sim.effects import EffectsSettings
 
     fields = dict(fields)
     only = fields.pop("effects", None)
-    if only is not None:
+    if only is not None and not base.effects.enabled:
         off = {name: False for name in EffectsSettings().names()}
         fields["effects"] = EffectsSettings(enabled=True, **{**off, **{name: True for name in only}})
+    for name, value in list(fields.items()):
+        if isinstance(value, dict):
+            fields[name] = dataclasses.replace(getattr(base, name), **value)
     return dataclasses.replace(base, **fields)
 
 
 def run_suites(model_path: str | os.PathLike, out: str | os.PathLike, suites: Sequence[str], *,
                settings: HeldoutSettings = HeldoutSettings(), seed: int = 0, free_speed=None,
-               progress: bool = True) -> dict:
-    """Evaluate the model on every level of ``suites`` (plus the nominal cell); returns shifts.json."""
+               scenario_path: str | os.PathLike | None = None, progress: bool = True) -> dict:
+    """Evaluate the model on every level of ``suites`` (plus the nominal cell, the base scenario:
+    ``scenario_path`` or the default cell); returns shifts.json. The ``plain`` column is the
+    encoding the model was trained on (``afrg train --free-speed`` models: relative to the free
+    speed)."""
     from afrg_estimator.evaluate import evaluate_dataset
 
     from .collect import load_base_scenario
 
     out = Path(out)
-    base = load_base_scenario(None)
+    base = load_base_scenario(scenario_path)
     levels = [("nominal", "nominal", {})] + [(s, name, f) for s in suites for name, f in SUITES[s]]
     rows = []
     for suite, name, fields in levels:
@@ -80,7 +113,7 @@ def run_suites(model_path: str | os.PathLike, out: str | os.PathLike, suites: Se
         for label in ("plain", "free_speed"):
             if label in row:
                 row[label]["rmse_vs_nominal"] = row[label]["rmse_n"] / nominal[label]["rmse_n"]
-    result = {"model": str(model_path), "heldout_seed": seed, "settings": dataclasses.asdict(settings),
+    result = {"model": str(model_path), "heldout_seed": seed, "scenario": str(scenario_path or "default"), "settings": dataclasses.asdict(settings),
               "free_speed": None if free_speed is None else dataclasses.asdict(free_speed), "levels": rows}
     out.mkdir(parents=True, exist_ok=True)
     (out / "shifts.json").write_text(json.dumps(result, indent=2, default=float))
@@ -125,7 +158,7 @@ def _plot(path: Path, rows: list[dict]) -> None:
 
 
 def main(suite: str, *, model_path: str, out: str, seed: int | None, argv: Sequence[str] = (),
-         free_speed=None) -> int:
+         free_speed=None, scenario: str | None = None) -> int:
     """Called by `afrg evaluate --shift SUITE` (``all``: every suite)."""
     from afrg_estimator.dataset import DatasetError
     from afrg_estimator.modelfile import ModelFileError
@@ -141,7 +174,7 @@ def main(suite: str, *, model_path: str, out: str, seed: int | None, argv: Seque
     try:
         settings = load_config(HeldoutConfig, overrides=list(argv)).heldout
         result = run_suites(model_path, out, suites, settings=settings, seed=0 if seed is None else seed,
-                            free_speed=free_speed)
+                            free_speed=free_speed, scenario_path=scenario)
     except (ConfigError, CollectError, DatasetError, ModelFileError, OSError, ValueError) as exc:
         print(f"afrg evaluate: {exc}", file=sys.stderr)
         return 2
