@@ -13,6 +13,7 @@ from dataclasses import dataclass
 KEYSPACE_VERSION = 1
 
 _NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+_GLOB = re.compile(r"^[A-Za-z0-9_\-*]{1,64}$")
 
 
 def validate_name(kind: str, name: str) -> str:
@@ -20,6 +21,33 @@ def validate_name(kind: str, name: str) -> str:
     if not isinstance(name, str) or not _NAME.match(name):
         raise ValueError(f"{kind} {name!r} must be 1-64 characters of [A-Za-z0-9_-]")
     return name
+
+
+def cell_pattern(cells: str) -> str:
+    """The Zenoh key chunk matching the cells ``cells`` names: a name, or a glob with ``*``.
+
+    Raises
+    ------
+    ValueError
+        ``cells`` is not 1-64 characters of ``[A-Za-z0-9_-*]``.
+    """
+    if not isinstance(cells, str) or not _GLOB.match(cells):
+        raise ValueError(f"cells {cells!r} must be a cell name or a glob of [A-Za-z0-9_-] and '*'")
+    if cells == "*":
+        return "*"
+    return re.sub(r"\*+", "$*", cells)  # a wildcard inside a chunk is $* in a key expression
+
+
+def cells_key(pattern: str, key: str) -> str:
+    """``key`` (one cell's, from :class:`CellKeys`) for every cell ``pattern`` (a
+    :func:`cell_pattern`) matches: ``cells_key("cell$*", CellKeys().audio_psd)`` is
+    ``afrg/cell$*/audio/psd``."""
+    return f"afrg/{pattern}/{key.split('/', 2)[2]}"
+
+
+def cell_of(key: str) -> str:
+    """The cell of a concrete key ``afrg/<cell>/...``."""
+    return key.split("/", 2)[1]
 
 
 @dataclass(frozen=True)
@@ -59,6 +87,11 @@ class CellKeys:
     @property
     def force_measured(self) -> str:
         return f"{self.root}/force/measured"
+
+    @property
+    def force_arm(self) -> str:
+        """The arm's own TCP wrench estimate (:class:`~afrg_shared.messages.ArmWrench`)."""
+        return f"{self.root}/force/arm"
 
     @property
     def robot_state(self) -> str:

@@ -340,7 +340,7 @@ class Service:
 
         def on_query(query: zenoh.Query) -> None:
             self.count(key, "received")
-            if not self._handled(key, handler, query):
+            if self._handled(key, handler, query) is not None:
                 query.reply_err(f"query handler for {key} failed".encode())
 
         self._declared.append(self.session.declare_queryable(key, on_query))

@@ -26,8 +26,12 @@ def _run_estimator(argv: list[str]) -> int:
     parser = service_parser("afrg estimator", "Estimate the normal force from PSD frames (PSDRegNet or baseline).")
     parser.add_argument("--model", metavar="PATH", help="model file written by `afrg train`")
     parser.add_argument("--kind", choices=("psdregnet", "baseline"), help="which estimator to run")
+    parser.add_argument("--cells", metavar="CELLS", help="serve many cells: a glob such as 'cell*' or a comma-"
+                        "separated list of names and globs (estimator.cells; default: --cell alone)")
     args = parser.parse_args(argv)
     extra = []
+    if args.cells:
+        extra.append("estimator.cells=[" + ",".join(_toml_str(c.strip()) for c in args.cells.split(",")) + "]")
     if args.model:
         extra.append(f"estimator.model_path={_toml_str(args.model)}")
     if args.kind:

@@ -38,6 +38,15 @@ class Estimate:
     reason: str = ""
 
 
+@dataclass(frozen=True)
+class Pending:
+    """A frame whose full stack waits for the network (:meth:`PsdRegNetEstimator.push`): the
+    confidence and reason it was rated with."""
+
+    confidence: float
+    reason: str
+
+
 def gated(force_n: float, confidence: float, reason: str, min_confidence: float) -> Estimate:
     """The estimate of a full stack: invalid when its confidence is below ``min_confidence``."""
     return Estimate(force_n, confidence >= min_confidence, confidence, reason)
@@ -78,19 +87,23 @@ class PsdRegNetEstimator:
         Below it a full-stack estimate is invalid (0 never gates: the offline evaluation).
     confidence:
         The confidence rule (default: the model file's, a silent frame held for the stack).
+    forward:
+        The network to run (default: a fused copy of the bundle's): estimators of many cells
+        share one (:mod:`afrg_estimator.batching`).
     """
 
     name = "psdregnet"
 
     def __init__(self, bundle: ModelBundle, warmup_runs: int = 20, fused: bool = True, *,
-                 min_confidence: float = DEFAULT_MIN_CONFIDENCE, confidence: ConfidenceRule | None = None) -> None:
+                 min_confidence: float = DEFAULT_MIN_CONFIDENCE, confidence: ConfidenceRule | None = None,
+                 forward: torch.nn.Module | None = None) -> None:
         self.bundle = bundle
         self.net = bundle.net.eval()
         for p in self.net.parameters():
             p.requires_grad_(False)
         self.n_bins = bundle.n_bins
         self.stack_len = bundle.stack_len
-        self._forward = FusedPSDRegNet(self.net) if fused else self.net
+        self._forward = forward if forward is not None else FusedPSDRegNet(self.net) if fused else self.net
         self._mean = float(bundle.label_mean_n)
         self._std = float(bundle.label_std_n)
         # (1, 1, F, n) tensor sharing memory with the numpy stack: no copy per frame
@@ -102,6 +115,16 @@ class PsdRegNetEstimator:
         self.confidence_rule = confidence or rule_from_bundle(bundle, hold_frames=self.stack_len)
         self._confidence = ConfidenceTracker(self.confidence_rule, max(REASON_BELOW, self.min_confidence))
         self.warmup(warmup_runs)
+
+    @property
+    def forward_module(self) -> torch.nn.Module:
+        """The network this estimator runs (``(B, 1, F, n)`` -> ``(B,)`` z-scores)."""
+        return self._forward
+
+    @property
+    def stack(self) -> np.ndarray:
+        """The ``(F, n)`` stack, oldest frame first (a view: copy it before the next push)."""
+        return self._stack
 
     def warmup(self, runs: int) -> None:
         with torch.inference_mode():
@@ -120,6 +143,17 @@ class PsdRegNetEstimator:
 
     def step(self, psd: np.ndarray, gap: bool = False, tick: int | None = None) -> Estimate:
         """Push one frame; estimate once the stack holds ``stack_len`` clean frames."""
+        est = self.push(psd, gap, tick)
+        if isinstance(est, Estimate):
+            return est
+        with torch.inference_mode():
+            return self.finish(float(self._forward(self._input)[0]), est)
+
+    def push(self, psd: np.ndarray, gap: bool = False, tick: int | None = None) -> Estimate | Pending:
+        """:meth:`step` up to the network: the estimate when it needs none (gap, stack filling),
+        else a :class:`Pending`: :attr:`stack` is then the network's input, and
+        :meth:`finish` makes the estimate from its output. Raises ``ValueError`` for a frame of
+        the wrong shape or with NaN/Inf (state kept)."""
         psd = np.asarray(psd, dtype=np.float32)
         if psd.shape != (self.n_bins,):
             raise ValueError(f"a PSD frame must have shape ({self.n_bins},), got {psd.shape}")
@@ -138,9 +172,11 @@ class PsdRegNetEstimator:
         self._filled = min(self._filled + 1, self.stack_len)
         if self._filled < self.stack_len:
             return Estimate(0.0, False, 0.0, FILLING_REASON)
-        with torch.inference_mode():
-            z = float(self._forward(self._input)[0])
-        return gated(z * self._std + self._mean, conf, reason, self.min_confidence)
+        return Pending(conf, reason)
+
+    def finish(self, z: float, pending: Pending) -> Estimate:
+        """The estimate of a frame :meth:`push` left ``pending``, from the network's z-score ``z``."""
+        return gated(z * self._std + self._mean, pending.confidence, pending.reason, self.min_confidence)
 
     def run_offline(self, frames: np.ndarray, gap: np.ndarray | None = None, batch: int = 256, *,
                     with_confidence: bool = False) -> tuple[np.ndarray, ...]:

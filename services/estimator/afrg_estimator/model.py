@@ -113,21 +113,33 @@ class FusedPSDRegNet(nn.Module):
         conv1, conv2 = fuse_conv_bn_eval(f[0], f[1]), fuse_conv_bn_eval(f[3], f[4])
         self.n_bins, self.stack_len = net.n_bins, net.stack_len
         for name, tensor in (("mask", net.mask.weight), ("w1", conv1.weight), ("b1", conv1.bias),
-                             ("w2", conv2.weight), ("b2", conv2.bias), ("fc1_w", head[0].weight),
-                             ("fc1_b", head[0].bias), ("fc2_w", head[3].weight), ("fc2_b", head[3].bias)):
+                             ("w2", conv2.weight), ("b2", conv2.bias), ("fc1_wt", head[0].weight.t()[None]),
+                             ("fc1_b", head[0].bias), ("fc2_wt", head[3].weight.t()[None]), ("fc2_b", head[3].bias)):
             t = tensor.detach().clone()
             if t.dim() == 4:
                 t = t.contiguous(memory_format=torch.channels_last)
-            self.register_buffer(name, t)
+            self.register_buffer(name, t.contiguous() if t.dim() == 3 else t)
         self.eval()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """``(B, 1, n_bins, stack_len)`` -> ``(B,)`` z-scored force predictions."""
+        """``(B, 1, n_bins, stack_len)`` -> ``(B,)`` z-scored force predictions.
+
+        Each sample's result does not depend on the batch it is in (bit for bit): oneDNN's
+        convolutions run each sample alike, and the two fully connected layers are one
+        matrix-vector product per sample (``baddbmm``), where ``F.linear``'s GEMM would block
+        the rows of a batch differently from a single row. So a multi-cell batch gives each
+        cell exactly what its own frame alone gives (docs/estimator.md, "Many cells").
+        """
         y = F.relu(F.conv2d(x * self.mask, self.w1, self.b1, padding=1))
         y = F.relu(F.conv2d(y, self.w2, self.b2, padding=1))
         y = F.adaptive_avg_pool2d(y, (4, 4)).flatten(1)
-        y = F.relu(F.linear(y, self.fc1_w, self.fc1_b))
-        return F.linear(y, self.fc2_w, self.fc2_b).squeeze(1)
+        y = F.relu(_rowwise_linear(y, self.fc1_wt, self.fc1_b))
+        return _rowwise_linear(y, self.fc2_wt, self.fc2_b).reshape(-1)
+
+
+def _rowwise_linear(x: torch.Tensor, weight_t: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``x @ weight_t + bias`` as one product per row (``(B, I)``, ``(1, I, O)`` -> ``(B, O)``)."""
+    return torch.baddbmm(bias, x.unsqueeze(1), weight_t.expand(x.shape[0], -1, -1)).squeeze(1)
 
 
 def layer_output_shapes(net: PSDRegNet) -> list[tuple[str, tuple[int, ...]]]:

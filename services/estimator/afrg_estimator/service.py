@@ -1,25 +1,42 @@
 """``afrg estimator``: PSD frames in, force estimates out, over Zenoh (thin adapter).
 
-Subscribes ``afrg/<cell>/audio/psd`` and publishes one ``ForceEstimate`` per frame on
-``afrg/<cell>/force/estimate`` with the frame's tick and time and the estimator's name. Frames
-whose band (``f_start_hz``, ``df_hz``, bin count) is not the one the model was trained on (an
-encoder with other settings) are counted as invalid, logged once per burst, and answered with an
-invalid estimate. Every estimate carries the core's confidence and reason; one whose confidence
-is below ``estimator.min_confidence`` is published with ``valid = False`` (docs/estimator.md,
+Serves one cell (``--cell``) or many (``estimator.cells``, ``--cells 'cell*'`` or a list): it
+subscribes ``afrg/<cell>/audio/psd`` of every matching cell and publishes one ``ForceEstimate``
+per frame on that cell's ``afrg/<cell>/force/estimate``, with the frame's tick and time and the
+estimator's name. The work is :mod:`afrg_estimator.batching`: one 40-frame stack per cell, one
+forward pass per batch of the frames that arrived within ``estimator.batch_deadline_periods``
+control periods; one cell is the same code with batches of one.
+
+Frames whose band (``f_start_hz``, ``df_hz``, bin count) is not the one the model was trained on
+(an encoder with other settings) are counted as invalid, logged once per burst, and answered
+with an invalid estimate; a payload that is no PSD frame is counted invalid and not answered.
+Every estimate carries the core's confidence and reason; one whose confidence is below
+``estimator.min_confidence`` is published with ``valid = False`` (docs/estimator.md,
 "Confidence"), so the controller's watchdog retracts.
+
+Besides its own token (``afrg/<cell>/health/estimator``, ``--cell``) the service declares that
+token for every cell it serves, named ones from the start and the cells a glob matches from
+their first frame or their audio service's token, and answers their ``.../stats``. A cell
+whose audio token goes away is no longer waited for and its stack is dropped; a glob-found
+cell's token is withdrawn with it.
 """
 
 from __future__ import annotations
 
-import math
+import queue
 import threading
 from dataclasses import dataclass
 from pathlib import Path
 
-from afrg_shared.config import RuntimeSettings, section, setting
-from afrg_shared.messages import ForceEstimate, PsdFrame
-from afrg_shared.runtime import Service
+import msgpack
+import zenoh
 
+from afrg_shared.config import ConfigError, RuntimeSettings, section, setting
+from afrg_shared.keys import CellKeys, cell_of, cell_pattern, cells_key
+from afrg_shared.messages import Message, PsdFrame
+from afrg_shared.runtime import Service, TypedPublisher
+
+from .batching import CellEstimators, FrameBatcher, Outcome
 from .confidence import DEFAULT_MIN_CONFIDENCE
 
 ESTIMATOR_KINDS = ("psdregnet", "baseline")
@@ -35,71 +52,41 @@ class EstimatorSettings:
     warmup_runs: int = setting(20, lo=0, hi=10_000)
     min_confidence: float = setting(DEFAULT_MIN_CONFIDENCE, lo=0.0, hi=1.0,
                                     help="an estimate less confident than this is published invalid (0: never)")
+    cells: tuple[str, ...] = setting(default_factory=tuple,
+                                     help="cells to serve: names or globs such as 'cell*' (empty: this service's cell)")
+    batch_deadline_periods: float = setting(0.25, lo=0.0, hi=10.0,
+                                            help="a batch waits at most this many control periods for the frames "
+                                                 "of the cells it expects")
+    max_batch: int = setting(64, lo=1, hi=256, help="frames per forward pass at most")
+
+    def __post_init__(self) -> None:
+        for i, cells in enumerate(self.cells):
+            try:
+                cell_pattern(cells)
+            except ValueError as exc:
+                raise ConfigError(f"estimator.cells[{i}]: {exc}") from None
 
 
 @dataclass(frozen=True)
 class EstimatorConfig(RuntimeSettings):
     estimator: EstimatorSettings = section(EstimatorSettings)
 
+    @property
+    def served(self) -> tuple[str, ...]:
+        """The names and globs of the cells this estimator serves."""
+        return self.estimator.cells or (self.cell,)
 
-class FrameBandMismatch(ValueError):
-    """A PSD frame from an encoder whose band differs from the model's."""
-
-
-class EstimatorAdapter:
-    """Frame -> estimate, with the band check and the sequence counter (no Zenoh here)."""
-
-    def __init__(self, estimator, *, f_start_hz: float, df_hz: float, n_bins: int) -> None:
-        self.estimator = estimator
-        self.f_start_hz = f_start_hz
-        self.df_hz = df_hz
-        self.n_bins = n_bins
-        self.seq = 0
-        self.valid_count = 0
-        self.model_path = ""  # where the model was loaded from (for the log)
-        self._lock = threading.Lock()  # Zenoh may call back from several threads
-
-    def check_band(self, frame: PsdFrame) -> None:
-        problems = []
-        if not math.isclose(frame.f_start_hz, self.f_start_hz, rel_tol=1e-9, abs_tol=1e-9):
-            problems.append(f"f_start_hz: frame={frame.f_start_hz} model={self.f_start_hz}")
-        if not math.isclose(frame.df_hz, self.df_hz, rel_tol=1e-9, abs_tol=1e-9):
-            problems.append(f"df_hz: frame={frame.df_hz} model={self.df_hz}")
-        if frame.psd.shape[0] != self.n_bins:
-            problems.append(f"n_bins: frame={frame.psd.shape[0]} model={self.n_bins}")
-        if problems:
-            raise FrameBandMismatch("PSD frame does not match the model's encoder settings: " + "; ".join(problems))
-
-    def on_frame(self, frame: PsdFrame) -> ForceEstimate:
-        """The estimate of one frame; raises FrameBandMismatch (see :meth:`invalid_for`)."""
-        self.check_band(frame)
-        with self._lock:
-            est = self.estimator.step(frame.psd, gap=frame.gap, tick=frame.tick)
-            self.seq += 1
-            self.valid_count += int(est.valid)
-            return ForceEstimate(seq=self.seq, t=frame.t, tick=frame.tick, force_n=est.force_n,
-                                 estimator=self.estimator.name, valid=est.valid, frame_seq=frame.seq,
-                                 confidence=min(1.0, max(0.0, float(est.confidence))),
-                                 confidence_reason=est.reason[:128])
+    @property
+    def deadline_s(self) -> float:
+        return self.estimator.batch_deadline_periods / self.time.control_rate_hz
 
 
-    def invalid_for(self, frame: PsdFrame) -> ForceEstimate:
-        """An invalid estimate for a frame that cannot be used: the lock-step loop still gets an
-        answer for the tick, and the controller sees no valid feedback (its safe state) instead
-        of waiting for one."""
-        with self._lock:
-            self.estimator.reset()  # the stack must not mix these frames with later ones
-            self.seq += 1
-            return ForceEstimate(seq=self.seq, t=frame.t, tick=frame.tick, force_n=0.0,
-                                 estimator=self.estimator.name, valid=False, frame_seq=frame.seq,
-                                 confidence=0.0, confidence_reason="frame band differs from the model's")
-
-
-def build_adapter(settings: EstimatorSettings) -> EstimatorAdapter:
-    """Load the model file and make the configured estimator (threads set, warmed up)."""
+def build_estimators(settings: EstimatorSettings) -> tuple[CellEstimators, str]:
+    """Load the model file and make the per-cell estimators (threads set, warmed up); returns
+    them and the model file's path."""
     import torch
 
-    from .core import PsdRegNetEstimator, make_estimator, set_intra_op_threads
+    from .core import set_intra_op_threads
     from .modelfile import ModelFileError, default_model_path, load_model
 
     model_path = settings.model_path or default_model_path()
@@ -111,34 +98,118 @@ def build_adapter(settings: EstimatorSettings) -> EstimatorAdapter:
     except RuntimeError:
         pass  # already fixed by earlier parallel work in this process
     bundle = load_model(Path(model_path))
-    estimator = make_estimator(settings.kind, bundle, min_confidence=settings.min_confidence)
-    if isinstance(estimator, PsdRegNetEstimator):
-        estimator.warmup(settings.warmup_runs)
-    enc = bundle.encoder_settings
-    adapter = EstimatorAdapter(estimator, f_start_hz=float(enc["f_start_hz"]), df_hz=1.0 / float(enc["window_s"]),
-                               n_bins=int(enc["n_bins"]))
-    adapter.model_path = str(model_path)
-    return adapter
+    return CellEstimators.from_bundle(settings.kind, bundle, settings.min_confidence,
+                                      settings.warmup_runs), str(model_path)
+
+
+class CellPresence:
+    """The health tokens and stats answers of the served cells other than the service's own."""
+
+    def __init__(self, svc: Service, estimators: CellEstimators) -> None:
+        self.svc = svc
+        self.estimators = estimators
+        self.tokens: dict[str, object] = {}
+        self.pinned: set[str] = set()  # named in estimator.cells: served whether or not they are there
+
+    def appear(self, cell: str) -> None:
+        if cell != self.svc.settings.cell and cell not in self.tokens:
+            self.tokens[cell] = self.svc.session.liveliness().declare_token(CellKeys(cell).health(self.svc.name))
+            self.svc.log.info("serving cell %s", cell)
+
+    def vanish(self, cell: str) -> None:
+        token = self.tokens.pop(cell, None) if cell not in self.pinned else None
+        if token is not None:
+            token.undeclare()
+            self.svc.log.info("cell %s is gone", cell)
+
+    def close(self) -> None:
+        for token in self.tokens.values():
+            token.undeclare()
+        self.tokens.clear()
+
+    def cells(self) -> dict[str, dict]:
+        return {cell: {"estimates": st.seq, "valid": st.valid, "unusable": st.unusable}
+                for cell, st in list(self.estimators.cells.items())}
+
+    def on_stats_query(self, query: zenoh.Query) -> None:
+        asked = zenoh.KeyExpr(str(query.key_expr))
+        for cell in sorted(self.tokens):
+            key = CellKeys(cell).stats(self.svc.name)
+            if asked.intersects(zenoh.KeyExpr(key)):
+                query.reply(key, msgpack.packb({**self.svc.stats(), "cell": cell}, use_bin_type=True))
 
 
 def main(config: EstimatorConfig) -> int:
     """Run the estimator service until SIGTERM/SIGINT."""
-    adapter = build_adapter(config.estimator)
+    estimators, model_path = build_estimators(config.estimator)
     with Service("estimator", config) as svc:
-        pub = svc.loop_publisher(svc.keys.force_estimate)
+        publishers: dict[str, TypedPublisher] = {}  # the batcher's thread alone uses them
+        events: queue.SimpleQueue = queue.SimpleQueue()  # (appear?, cell) for the main thread
+        seen: set[str] = set()
+        presence = CellPresence(svc, estimators)
+        watchers: list = []  # the audio tokens' liveliness subscribers
 
-        def on_frame(frame: PsdFrame) -> None:
-            try:
-                msg = adapter.on_frame(frame)
-            except FrameBandMismatch as exc:
-                svc.count(svc.keys.audio_psd, "invalid")
-                svc.burst_log.warning("band", str(exc))
-                msg = adapter.invalid_for(frame)
-            pub.put(msg)
+        def publish(outcome: Outcome) -> None:
+            keys = CellKeys(outcome.cell)
+            if outcome.problem:
+                svc.count(keys.audio_psd, "invalid")
+                svc.burst_log.warning(f"band:{outcome.cell}", f"{keys.audio_psd}: {outcome.problem}")
+            pub = publishers.get(outcome.cell)
+            if pub is None:
+                pub = publishers[outcome.cell] = svc.loop_publisher(keys.force_estimate)
+            pub.put(outcome.estimate)
 
-        svc.add_stats("estimator", lambda: adapter.estimator.name)
-        svc.add_stats("valid_estimates", lambda: adapter.valid_count)
-        svc.subscribe(svc.keys.audio_psd, PsdFrame, on_frame)
-        svc.log.info("estimating with %s from %s", adapter.estimator.name, adapter.model_path)
-        svc.wait()
+        batcher = FrameBatcher(estimators, publish, deadline_s=config.deadline_s,
+                               max_batch=config.estimator.max_batch)
+
+        def on_message(key: str, msg: Message) -> None:
+            if not isinstance(msg, PsdFrame):
+                svc.count(key, "invalid")
+                svc.burst_log.warning(f"kind:{key}", f"dropped a {msg.KIND} on {key}: not a PSD frame")
+                return
+            cell = cell_of(key)
+            batcher.put(cell, msg)
+            if cell not in seen:
+                seen.add(cell)
+                events.put((True, cell))
+
+        def on_audio_health(sample: zenoh.Sample) -> None:
+            cell = cell_of(str(sample.key_expr))
+            if sample.kind == zenoh.SampleKind.DELETE:
+                batcher.vanish(cell)
+                seen.discard(cell)
+            events.put((sample.kind == zenoh.SampleKind.PUT, cell))
+
+        for cells in config.served:
+            if "*" not in cells:
+                presence.pinned.add(cells)
+                presence.appear(cells)
+        for pattern in map(cell_pattern, config.served):
+            svc.subscribe_any(cells_key(pattern, svc.keys.audio_psd), on_message)
+            watchers.append(svc.session.liveliness().declare_subscriber(
+                cells_key(pattern, svc.keys.health("audio")), on_audio_health, history=True))
+            svc.queryable(cells_key(pattern, svc.keys.stats(svc.name)), presence.on_stats_query)
+        svc.add_stats("estimator", lambda: estimators.name)
+        svc.add_stats("valid_estimates", lambda: sum(st.valid for st in list(estimators.cells.values())))
+        svc.add_stats("cells", presence.cells)
+        svc.add_stats("batching", batcher.stats.figures)
+        worker = threading.Thread(target=batcher.run, args=(svc.stop_event,), name="estimator-batches", daemon=True)
+        worker.start()
+        svc.log.info("estimating with %s from %s for %s (batches: deadline %.2f ms, at most %d frames)",
+                     estimators.name, model_path, ", ".join(config.served), config.deadline_s * 1e3,
+                     config.estimator.max_batch)
+        try:
+            while not svc.stop_event.is_set():
+                try:
+                    appeared, cell = events.get(timeout=0.2)  # short waits keep signal handlers responsive
+                except queue.Empty:
+                    continue
+                (presence.appear if appeared else presence.vanish)(cell)
+        finally:
+            svc.stop()
+            batcher.wake()
+            worker.join(timeout=10.0)
+            for watcher in watchers:
+                watcher.undeclare()
+            presence.close()
     return 0

@@ -12,7 +12,6 @@ relay of our own for remote viewers (the rerun binary with ``--serve-grpc``, bou
 
 from __future__ import annotations
 
-import re
 import shutil
 import sys
 import threading
@@ -24,7 +23,7 @@ import rerun as rr
 import zenoh
 
 from afrg_shared.config import ConfigError, RuntimeSettings, section, setting
-from afrg_shared.keys import CellKeys
+from afrg_shared.keys import CellKeys, cell_pattern, cells_key
 from afrg_shared.procs import ManagedProcess
 from afrg_shared.runtime import Service, query_stats
 
@@ -54,28 +53,9 @@ def telemetry_keys(keys) -> list[str]:
             keys.job_events, keys.tool_free_speed]
 
 
-_GLOB = re.compile(r"^[A-Za-z0-9_\-*]{1,64}$")
-
-
-def cell_pattern(cells: str) -> str:
-    """The Zenoh key chunk matching the cells ``cells`` names: a name, or a glob with ``*``.
-
-    Raises
-    ------
-    ValueError
-        ``cells`` is not 1-64 characters of ``[A-Za-z0-9_-*]``.
-    """
-    if not _GLOB.match(cells):
-        raise ValueError(f"cells {cells!r} must be a cell name or a glob of [A-Za-z0-9_-] and '*'")
-    if cells == "*":
-        return "*"
-    return re.sub(r"\*+", "$*", cells)  # a wildcard inside a chunk is $* in a key expression
-
-
 def cell_keys(pattern: str) -> list[str]:
     """:func:`telemetry_keys` of every cell ``pattern`` (a :func:`cell_pattern`) matches."""
-    probe = CellKeys("CELL")
-    return [key.replace(probe.root, f"afrg/{pattern}", 1) for key in telemetry_keys(probe)]
+    return [cells_key(pattern, key) for key in telemetry_keys(CellKeys("CELL"))]
 
 
 class Cells:

@@ -1,0 +1,287 @@
+"""Many cells, one network: per-cell frame stacks, one forward pass per batch. No Zenoh here.
+
+:class:`CellEstimators` keeps one streaming estimator per cell (its 40-frame stack, gap rule and
+confidence; :class:`~afrg_estimator.core.PsdRegNetEstimator` instances sharing one network) and
+turns a batch of ``(cell, PsdFrame)`` into one ``ForceEstimate`` per frame with a single forward
+pass over every stack that is full. A frame that cannot be used (another encoder's band, a
+non-finite value) gets an invalid estimate and resets only its own cell. Because the network
+gives each sample what it gives that sample alone (``FusedPSDRegNet``), a cell's estimates do
+not depend on which other cells share its batches: they are bit for bit those of the same
+frames fed one by one (the single-cell service is this code with one cell).
+
+:class:`FrameBatcher` decides what a batch is. Frames are queued as they arrive (any thread);
+a batch opens with the oldest queued frame and closes as soon as every *expected* cell has a
+frame in it, when it holds ``max_batch`` frames, or ``deadline_s`` after it opened, whichever
+comes first. Expected are the cells that sent a frame and have not since missed a deadline or
+vanished (:meth:`FrameBatcher.vanish`): a cell whose frame is late holds the others up at most
+once, for one deadline, and is not waited for again until its next frame arrives. One cell
+alone is never waited for: its batch closes on arrival.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from afrg_shared.messages import ForceEstimate, PsdFrame
+
+from .core import Estimate, Pending, PsdRegNetEstimator, StreamingEstimator, make_estimator
+from .modelfile import ModelBundle
+
+#: The reason of the invalid estimate a frame from an encoder with another band gets.
+BAND_REASON = "frame band differs from the model's"
+
+
+class FrameBandMismatch(ValueError):
+    """A PSD frame from an encoder whose band differs from the model's."""
+
+
+@dataclass(frozen=True)
+class FrameBand:
+    """The PSD band a model was trained on: frames must have exactly it."""
+
+    f_start_hz: float
+    df_hz: float
+    n_bins: int
+
+    @classmethod
+    def of(cls, bundle: ModelBundle) -> "FrameBand":
+        enc = bundle.encoder_settings
+        return cls(float(enc["f_start_hz"]), 1.0 / float(enc["window_s"]), int(enc["n_bins"]))
+
+    def check(self, frame: PsdFrame) -> None:
+        """Raise :class:`FrameBandMismatch` naming every field where ``frame`` differs."""
+        problems = []
+        if not math.isclose(frame.f_start_hz, self.f_start_hz, rel_tol=1e-9, abs_tol=1e-9):
+            problems.append(f"f_start_hz: frame={frame.f_start_hz} model={self.f_start_hz}")
+        if not math.isclose(frame.df_hz, self.df_hz, rel_tol=1e-9, abs_tol=1e-9):
+            problems.append(f"df_hz: frame={frame.df_hz} model={self.df_hz}")
+        if frame.psd.shape[0] != self.n_bins:
+            problems.append(f"n_bins: frame={frame.psd.shape[0]} model={self.n_bins}")
+        if problems:
+            raise FrameBandMismatch("PSD frame does not match the model's encoder settings: " + "; ".join(problems))
+
+
+def estimator_factory(kind: str, bundle: ModelBundle, min_confidence: float,
+                      warmup_runs: int = 0) -> Callable[[], StreamingEstimator]:
+    """Make the per-cell estimators of ``kind``: PSDRegNet ones share one network (warmed up once)."""
+    if kind != "psdregnet":
+        return lambda: make_estimator(kind, bundle, min_confidence)
+    forward = PsdRegNetEstimator(bundle, warmup_runs=warmup_runs, min_confidence=min_confidence).forward_module
+    return lambda: PsdRegNetEstimator(bundle, warmup_runs=0, min_confidence=min_confidence, forward=forward)
+
+
+@dataclass
+class CellState:
+    """One cell's estimator and counters."""
+
+    estimator: StreamingEstimator
+    seq: int = 0  # estimates published for this cell
+    valid: int = 0
+    unusable: int = 0  # frames answered invalid for their band or values
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """One frame's estimate; ``problem`` says why the frame was unusable ("" if it was used)."""
+
+    cell: str
+    estimate: ForceEstimate
+    problem: str = ""
+
+
+class CellEstimators:
+    """One estimator state per cell, one forward pass per batch (see the module docstring).
+
+    Not thread-safe: one thread (the batcher's) calls :meth:`estimate` and :meth:`drop`.
+    """
+
+    def __init__(self, factory: Callable[[], StreamingEstimator], band: FrameBand) -> None:
+        self._factory = factory
+        self.band = band
+        self.cells: dict[str, CellState] = {}
+        self.name = factory().name
+        self.forward_passes = 0
+        self.batched_frames = 0  # frames that went through the network
+
+    @classmethod
+    def from_bundle(cls, kind: str, bundle: ModelBundle, min_confidence: float,
+                    warmup_runs: int = 0) -> "CellEstimators":
+        return cls(estimator_factory(kind, bundle, min_confidence, warmup_runs), FrameBand.of(bundle))
+
+    def state(self, cell: str) -> CellState:
+        st = self.cells.get(cell)
+        if st is None:
+            st = self.cells[cell] = CellState(self._factory())
+        return st
+
+    def drop(self, cell: str) -> None:
+        """Forget a cell (it vanished): a cell of that name starts afresh (stack and seq)."""
+        self.cells.pop(cell, None)
+
+    def estimate(self, batch: Sequence[tuple[str, PsdFrame]]) -> list[Outcome]:
+        """One outcome per frame, in order; a cell's frames are taken in the order given."""
+        outcomes: list[Outcome | None] = [None] * len(batch)
+        pending: list[tuple[int, CellState, PsdFrame, Pending]] = []  # frames waiting for the network
+        stacks: list[np.ndarray] = []
+        for i, (cell, frame) in enumerate(batch):
+            st = self.state(cell)
+            try:
+                self.band.check(frame)
+                push = getattr(st.estimator, "push", None)
+                est = st.estimator.step(frame.psd, frame.gap, frame.tick) if push is None else \
+                    push(frame.psd, frame.gap, frame.tick)
+            except ValueError as exc:  # band, shape or NaN: this frame alone is unusable
+                st.estimator.reset()  # the stack must not mix these frames with later ones
+                st.unusable += 1
+                reason = BAND_REASON if isinstance(exc, FrameBandMismatch) else f"unusable frame: {exc}"
+                outcomes[i] = Outcome(cell, self._message(st, frame, Estimate(0.0, False, 0.0, reason)), str(exc))
+                continue
+            if isinstance(est, Pending):  # copied: a later frame of the same cell moves the stack
+                pending.append((i, st, frame, est))
+                stacks.append(st.estimator.stack.copy())
+            else:
+                outcomes[i] = Outcome(cell, self._message(st, frame, est))
+        if pending:
+            x = torch.from_numpy(np.stack(stacks)).unsqueeze(1)
+            with torch.inference_mode():
+                z = pending[0][1].estimator.forward_module(x).double().numpy()
+            self.forward_passes += 1
+            self.batched_frames += len(pending)
+            for (i, st, frame, rated), zi in zip(pending, z):
+                outcomes[i] = Outcome(batch[i][0], self._message(st, frame, st.estimator.finish(float(zi), rated)))
+        return outcomes  # type: ignore[return-value]
+
+    def _message(self, st: CellState, frame: PsdFrame, est: Estimate) -> ForceEstimate:
+        st.seq += 1
+        st.valid += int(est.valid)
+        return ForceEstimate(seq=st.seq, t=frame.t, tick=frame.tick, force_n=est.force_n,
+                             estimator=self.name, valid=est.valid, frame_seq=frame.seq,
+                             confidence=min(1.0, max(0.0, float(est.confidence))),
+                             confidence_reason=est.reason[:128])
+
+
+@dataclass
+class BatchStats:
+    """What the batcher did: batches by what closed them, frames, latency from arrival to publish."""
+
+    batches: int = 0
+    frames: int = 0
+    closed_complete: int = 0  # every expected cell had its frame
+    closed_full: int = 0  # max_batch frames
+    closed_deadline: int = 0  # the deadline passed first
+    late_cells: int = 0  # expected cells a deadline closed a batch without
+    latency_s: deque = field(default_factory=lambda: deque(maxlen=100_000))
+
+    def figures(self) -> dict:
+        lat = np.asarray(self.latency_s) * 1e3
+        pct = {f"latency_p{q}_ms": float(np.percentile(lat, q)) if lat.size else None for q in (50, 99)}
+        return {"batches": self.batches, "frames": self.frames, "closed_complete": self.closed_complete,
+                "closed_full": self.closed_full, "closed_deadline": self.closed_deadline,
+                "late_cells": self.late_cells, "mean_batch": self.frames / self.batches if self.batches else 0.0,
+                **pct}
+
+
+class FrameBatcher:
+    """Queue frames of many cells, estimate them in batches, hand each estimate on.
+
+    ``publish(outcome)`` runs on the batcher's thread (:meth:`run`), in arrival order per cell.
+    ``clock`` is ``time.monotonic`` by default; :meth:`put` may be called from any thread.
+    """
+
+    def __init__(self, estimators: CellEstimators, publish: Callable[[Outcome], None], *, deadline_s: float,
+                 max_batch: int = 64, clock: Callable[[], float] = time.monotonic) -> None:
+        if deadline_s < 0 or max_batch < 1:
+            raise ValueError(f"deadline_s must be >= 0 and max_batch >= 1, got {deadline_s}, {max_batch}")
+        self.estimators = estimators
+        self.publish = publish
+        self.deadline_s = float(deadline_s)
+        self.max_batch = int(max_batch)
+        self.clock = clock
+        self.stats = BatchStats()
+        self._queue: deque[tuple[str, PsdFrame, float]] = deque()
+        self._expected: set[str] = set()
+        self._vanished: set[str] = set()  # state to drop on the batcher's thread
+        self._cond = threading.Condition()
+
+    # ------------------------------------------------------------------ any thread
+
+    def put(self, cell: str, frame: PsdFrame) -> None:
+        with self._cond:
+            self._queue.append((cell, frame, self.clock()))
+            self._expected.add(cell)
+            self._vanished.discard(cell)
+            self._cond.notify()
+
+    def vanish(self, cell: str) -> None:
+        """The cell is gone (its liveliness token left): do not wait for it, forget its stack."""
+        with self._cond:
+            self._expected.discard(cell)
+            self._vanished.add(cell)
+            self._cond.notify()
+
+    @property
+    def expected(self) -> set[str]:
+        with self._cond:
+            return set(self._expected)
+
+    def wake(self) -> None:
+        """Let a waiting :meth:`run_once` return (to check its stop event)."""
+        with self._cond:
+            self._cond.notify_all()
+
+    # ------------------------------------------------------------------ the batcher's thread
+
+    def take(self, timeout_s: float | None = None) -> list[tuple[str, PsdFrame, float]]:
+        """The next batch (``(cell, frame, arrival)``, arrival order); ``[]`` if none opened in time."""
+        with self._cond:
+            if not self._queue and not self._cond.wait_for(lambda: bool(self._queue), timeout_s):
+                return []
+            close_at = self._queue[0][2] + self.deadline_s
+            while True:
+                cells = {c for c, _, _ in self._queue}
+                if len(self._queue) >= self.max_batch:
+                    self.stats.closed_full += 1
+                    break
+                if self._expected <= cells:
+                    self.stats.closed_complete += 1
+                    break
+                remaining = close_at - self.clock()
+                if remaining <= 0:
+                    late = self._expected - cells
+                    self._expected -= late  # not waited for again until its next frame
+                    self.stats.closed_deadline += 1
+                    self.stats.late_cells += len(late)
+                    break
+                self._cond.wait(remaining)
+            n = min(len(self._queue), self.max_batch)
+            return [self._queue.popleft() for _ in range(n)]
+
+    def run_once(self, timeout_s: float | None = None) -> int:
+        """Take one batch, estimate it and publish each estimate; returns the frames handled."""
+        with self._cond:
+            gone, self._vanished = self._vanished, set()
+        for cell in gone:
+            self.estimators.drop(cell)
+        batch = self.take(timeout_s)
+        if not batch:
+            return 0
+        outcomes = self.estimators.estimate([(c, f) for c, f, _ in batch])
+        for outcome, (_, _, arrived) in zip(outcomes, batch):
+            self.publish(outcome)
+            self.stats.latency_s.append(self.clock() - arrived)
+        self.stats.batches += 1
+        self.stats.frames += len(batch)
+        return len(batch)
+
+    def run(self, stop: threading.Event, poll_s: float = 0.2) -> None:
+        """:meth:`run_once` until ``stop`` is set."""
+        while not stop.is_set():
+            self.run_once(poll_s)
