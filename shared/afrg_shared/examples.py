@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .messages import (AudioChunk, ForceEstimate, FreeSpeed, JobRequest, JobStatus, JointCommand, Message,
+from .messages import (ArmWrench, AudioChunk, ForceEstimate, FreeSpeed, JobRequest, JobStatus, JointCommand, Message,
                        ProcessTruth, PsdFrame, RobotState, Wrench)
 
 
@@ -25,6 +25,8 @@ def example_messages(seed: int = 0) -> list[Message]:
         FreeSpeed(seq=3, t=t, hz=577.7, uncertainty_hz=0.05, windows=5, applied=True),
         Wrench(seq=4, t=t, tick=1234, force_n=np.array([0.1, -0.2, 3.0]), torque_nm=np.array([0.01, 0.0, -0.02]),
                normal_force_n=3.0),
+        ArmWrench(seq=4, t=t, tick=1234, force_n=np.array([0.8, -1.9, 4.1]), torque_nm=np.array([0.3, -0.1, 0.2]),
+                  normal_force_n=4.1, source="robot_sim"),
         RobotState(seq=5, t=t, tick=1234, q_rad=rng.uniform(-3, 3, 6), dq_rad_s=rng.uniform(-0.1, 0.1, 6),
                    tcp_pos_m=np.array([0.4, 0.1, 0.2]), tcp_quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0])),
         JointCommand(seq=6, t=t, tick=1234, dq_rad_s=rng.uniform(-0.1, 0.1, 6)),

@@ -174,6 +174,9 @@ class PsdFrame(Message):
     df_hz: float = f64(1e-3, 1e6)
     psd: np.ndarray = array("<f4", (None,), lo=0.0, hi=1.0, max_items=65536)
     gap: bool = boolean(default=False)  # audio was missing inside this frame's window
+    # share of the samples of the frame's newest hop at full scale (the ADC clipped); 0 from
+    # producers that do not count
+    clipped_fraction: float = f64(0.0, 1.0, default=0.0)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -217,6 +220,22 @@ class Wrench(Message):
     force_n: np.ndarray = array("<f8", (3,), lo=-MAX_FORCE_N, hi=MAX_FORCE_N)
     torque_nm: np.ndarray = array("<f8", (3,), lo=-100.0, hi=100.0)
     normal_force_n: float = f64(-MAX_FORCE_N, MAX_FORCE_N)  # force pressing the tool into the work
+
+
+@dataclass(frozen=True, kw_only=True)
+class ArmWrench(Message):
+    """The arm's own estimate of the external wrench at the TCP, in the base (world) frame, from
+    its joint torques or motor currents (robot_sim's model; a UR's ``getActualTCPForce``): coarse,
+    newtons of noise and bias, but independent of the F/T sensor and of the audio.
+    ``normal_force_n`` is the force pressing the tool into the work (the component along the
+    surface normal of the force the work exerts on the tool)."""
+
+    KIND: ClassVar[str] = "arm_wrench"
+    tick: int = i64(0, 2**63 - 1)
+    force_n: np.ndarray = array("<f8", (3,), lo=-MAX_FORCE_N, hi=MAX_FORCE_N)
+    torque_nm: np.ndarray = array("<f8", (3,), lo=-1000.0, hi=1000.0)
+    normal_force_n: float = f64(-MAX_FORCE_N, MAX_FORCE_N)
+    source: str = text(max_len=64, default="")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -23,6 +23,9 @@ Conventions
       backwards by more than that, restarts the stream (warm-up again). A block that lies
       wholly before the expected sample by less than that is a late duplicate and is dropped;
       one that overlaps is trimmed to its new samples.
+    * Clipping: each frame carries ``clipped_fraction``, the share of its block's samples at full
+      scale (``|x| >= CLIP_LEVEL``), so a consumer can tell a saturated input from a loud one (the
+      controller's clipping trip, docs/controller.md).
     * A block with ``overflow`` set (the device lost an unknown number of samples just before
       it) flags the frames whose window spans that point.
 """
@@ -37,6 +40,15 @@ import numpy as np
 from afrg_shared.messages import PsdFrame
 
 from .encoder import EncoderSettings, PsdEncoder
+
+#: A sample at or beyond this magnitude (full scale is 1.0) counts as clipped.
+CLIP_LEVEL = 0.999
+
+
+def clipped_fraction(samples: np.ndarray) -> float:
+    """Share of ``samples`` at full scale (0.0 for an empty block)."""
+    x = np.asarray(samples)
+    return float(np.count_nonzero(np.abs(x) >= CLIP_LEVEL)) / x.size if x.size else 0.0
 
 
 @dataclass(frozen=True)
@@ -237,21 +249,22 @@ class PsdFramer:
             self.rejected_blocks += 1
             self.last_problem = str(exc)
             frames = []
+        clipped = clipped_fraction(block.samples)
         if self.mode == "lockstep":
             if not frames:
-                return [self._filler(block)]
+                return [self._filler(block, clipped)]
             self.skipped_frames += len(frames) - 1
             f = frames[-1]
-            return [self._message(block.tick, f.t, f.psd, f.gap)]
-        return [self._message(f.end_sample // self._hop, f.t, f.psd, f.gap) for f in frames]
+            return [self._message(block.tick, f.t, f.psd, f.gap, clipped)]
+        return [self._message(f.end_sample // self._hop, f.t, f.psd, f.gap, clipped) for f in frames]
 
-    def _filler(self, block: AudioBlock) -> PsdFrame:
+    def _filler(self, block: AudioBlock, clipped: float = 0.0) -> PsdFrame:
         self.filler_frames += 1
         n = int(np.asarray(block.samples).size)
         t = block.t + max(n - 1, 0) / block.sample_rate_hz
-        return self._message(block.tick, t, self._zeros, True)
+        return self._message(block.tick, t, self._zeros, True, clipped)
 
-    def _message(self, tick: int, t: float, psd: np.ndarray, gap: bool) -> PsdFrame:
+    def _message(self, tick: int, t: float, psd: np.ndarray, gap: bool, clipped: float = 0.0) -> PsdFrame:
         self.seq += 1
         return PsdFrame(seq=self.seq, t=max(t, 0.0), tick=tick, f_start_hz=self._f_start, df_hz=self._df,
-                        psd=psd, gap=bool(gap))
+                        psd=psd, gap=bool(gap), clipped_fraction=clipped)

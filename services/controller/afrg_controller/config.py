@@ -48,6 +48,27 @@ class ControllerSettings:
                                      help="lock-step: how long to wait for a tick's feedback before "
                                           "answering with the stale one (below time.lockstep_timeout_s, "
                                           "so the simulator does not give up on the command first)")
+    # --- safety channels independent of the F/T sensor (docs/controller.md, "Safety")
+    arm_force_limit_n: float = setting(15.0, lo=1.0, hi=500.0,
+                                       help="the arm's own TCP force estimate (ArmWrench on force/arm, biased at "
+                                            "each pass start) above this -> retract, whatever the audio says")
+    arm_disagreement_n: float = setting(3.5, lo=0.0, hi=500.0,
+                                        help="approach, contact, grind: the arm's force estimate above the feedback "
+                                             "by more than this -> retract (the feedback does not see the load: a "
+                                             "speed-controlled tool, a wrong model); 0 = off")
+    stall_speed_ratio: float = setting(0.45, lo=0.0, hi=0.99,
+                                       help="the tool's rotation (the PSD's dominant peak) below this share of its "
+                                            "free speed -> retract (overload, on the way to the stall); 0 = off")
+    tool_free_speed_hz: float = setting(577.6, lo=1.0, hi=1e5,
+                                        help="the tool's free speed for stall_speed_ratio when no measured one "
+                                             "(tool/free_speed, not applied to the frames) has arrived")
+    stall_min_peak_to_floor: float = setting(5.0, lo=1.0, hi=1e6,
+                                             help="the stall check judges only frames whose peak is at least this "
+                                                  "many times their median (a silent or noise-only frame has no "
+                                                  "rotation line to read)")
+    clip_trip_fraction: float = setting(0.001, lo=0.0, hi=1.0,
+                                        help="acoustic/baseline feedback, approach to grind: a PSD frame whose audio "
+                                             "has more than this share of samples at full scale -> retract; 1 = off")
     max_depth_m: float = setting(0.003, lo=0.0, hi=0.05,
                                  help="TCP may not go deeper than this below the unground top")
     workspace_edge_margin_m: float = setting(0.03, lo=0.0, hi=0.5, help="x margin beyond the edge ends")

@@ -14,11 +14,15 @@ Safety is checked on every step whatever a job asked for:
 * non-finite or malformed inputs are rejected (counted) and so look missing to the watchdog;
 * TCP outside the workspace box or deeper than ``max_depth_m`` -> retract; joints near their
   limits -> stop;
-* a feedback sample older than the current period is never acted upon (the admittance holds).
+* a feedback sample older than the current period is never acted upon (the admittance holds);
+* channels independent of the F/T sensor: the arm's own TCP force estimate above
+  ``arm_force_limit_n``, or above the feedback by ``arm_disagreement_n`` once the approach
+  starts; the tool's rotation frequency (the PSD's dominant peak) below ``stall_speed_ratio`` of
+  its free speed; clipped audio under acoustic feedback -> retract, job failed.
 
-The F/T normal force (the measured force, and the feedback when it is ``ft``) is biased in
-software at each pass start, out of contact, on the mean of its readings over the last
-``ft_bias_window_s`` (:meth:`Controller._tare_ft`).
+The F/T normal force (the measured force, and the feedback when it is ``ft``) and the arm's
+force estimate are biased in software at each pass start, out of contact, on the mean of their
+readings over the last ``ft_bias_window_s`` (:meth:`Controller._tare_ft`).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import numpy as np
 
 from afrg_shared.cell import GRINDING_ROTATION, SURFACE_NORMAL
 from afrg_shared.messages import JobRequest, JobStatus
+from afrg_shared.spectrum import peak_frequency, peak_to_floor
 
 from .config import ControllerSettings
 from .jobs import JobPlan, JobRefused, Pass, plan_job
@@ -60,6 +65,24 @@ class StepOutput:
 class _Sample:
     t_s: float = -math.inf
     value: float = math.nan
+
+
+@dataclass
+class _ToolSample:
+    """What the controller reads from one PSD frame."""
+
+    t_s: float = -math.inf
+    hz: float = math.nan  # the dominant peak's frequency
+    peak_to_floor: float = 1.0
+    clipped_fraction: float = 0.0
+
+
+def _window_mean(history, t_s: float, window_s: float) -> float | None:
+    """Mean of the readings of ``history`` ((t, value) pairs) stamped in ``(t_s - window_s, t_s]``,
+    else the newest one up to ``t_s``; None if there is none."""
+    upto = [(t, f) for t, f in history if t <= t_s]
+    window = [f for t, f in upto if t > t_s - window_s] or [f for _, f in upto[-1:]]
+    return math.fsum(window) / len(window) if window else None
 
 
 @dataclass
@@ -107,7 +130,7 @@ class Controller:
         self._q_lo = (self.kin.lower_limit_rad + margin).tolist()
         self._q_hi = (self.kin.upper_limit_rad - margin).tolist()
         self.counters = {"rejected_robot_state": 0, "rejected_feedback": 0, "rejected_measured": 0,
-                         "safety_retracts": 0, "steps": 0}
+                         "rejected_arm": 0, "rejected_psd": 0, "safety_retracts": 0, "steps": 0}
         self._q = None
         self._dq = None
         self._robot_t = -math.inf
@@ -120,6 +143,13 @@ class Controller:
         self._measured_history: deque[tuple[float, float]] = deque(maxlen=4096)
         #: software bias of the F/T normal force (N), taken at each pass start (see _tare_ft)
         self.ft_bias_n = 0.0
+        self._arm = _Sample()
+        self._arm_history: deque[tuple[float, float]] = deque(maxlen=4096)
+        #: software bias of the arm's force estimate (N), taken with the F/T's
+        self.arm_bias_n = 0.0
+        self._tool = _ToolSample()
+        #: the tool's measured free speed (Hz) for the stall check; None: tool_free_speed_hz
+        self.free_speed_hz: float | None = None
         self._events: list[JobStatus] = []
         self._results: OrderedDict[str, JobStatus] = OrderedDict()
         self._seq = 0
@@ -177,18 +207,54 @@ class Controller:
 
     def update_measured_force(self, t_s: float, force_n: float) -> bool:
         """F/T normal force used for the job metrics (and for the hard limit)."""
+        sample = self._reading(t_s, force_n, "rejected_measured", self._measured_history)
+        if sample is None:
+            return False
+        self._measured = sample
+        return True
+
+    def update_arm_force(self, t_s: float, normal_force_n: float) -> bool:
+        """The arm's own estimate of the normal force at the TCP (``ArmWrench.normal_force_n``)."""
+        sample = self._reading(t_s, normal_force_n, "rejected_arm", self._arm_history)
+        if sample is None:
+            return False
+        self._arm = sample
+        return True
+
+    def _reading(self, t_s: float, value, counter: str, history: deque) -> _Sample | None:
+        """A finite force reading as a sample, kept in ``history`` for the pass-start bias; None
+        (and counted under ``counter``) if it or its time is not a finite number."""
         try:
-            f = float(force_n)
+            f = float(value)
         except (TypeError, ValueError):
             f = math.nan
         if not math.isfinite(f) or not math.isfinite(t_s):
-            self.counters["rejected_measured"] += 1
+            self.counters[counter] += 1
+            return None
+        if history and history[-1][0] == t_s:
+            history.pop()  # a later reading for the same instant supersedes
+        history.append((float(t_s), f))
+        return _Sample(float(t_s), f)
+
+    def update_psd(self, t_s: float, psd, f_start_hz: float, df_hz: float, clipped_fraction: float = 0.0) -> bool:
+        """One PSD frame of the tool's sound: its rotation peak (stall check) and how much of its
+        audio clipped (acoustic feedback)."""
+        try:
+            p = np.asarray(psd, dtype=float).reshape(-1)
+            ok = p.size >= 3 and math.isfinite(float(p.sum())) and math.isfinite(t_s)
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            self.counters["rejected_psd"] += 1
             return False
-        self._measured = _Sample(float(t_s), f)
-        if self._measured_history and self._measured_history[-1][0] == t_s:
-            self._measured_history.pop()  # a later reading for the same instant supersedes
-        self._measured_history.append((float(t_s), f))
+        self._tool = _ToolSample(float(t_s), peak_frequency(p, f_start_hz, df_hz), peak_to_floor(p),
+                                 float(clipped_fraction))
         return True
+
+    def update_free_speed(self, hz: float, applied: bool = False) -> None:
+        """The tool's measured free speed (``FreeSpeed``); when the frames are encoded relative to
+        it (``applied``) their peaks are in the nominal tool's terms, so the nominal one counts."""
+        self.free_speed_hz = None if applied or not (math.isfinite(hz) and hz > 0) else float(hz)
 
     # ================================================================ job API
 
@@ -297,6 +363,8 @@ class Controller:
             if peak > s.force_limit_n - s.force_trip_margin_n:
                 self._fault(t_s, f"normal force {peak:.2f} N reached the hard limit {s.force_limit_n:g} N "
                                  f"(trip margin {s.force_trip_margin_n:g} N)")
+            elif (why := self._independent_channels(t_s, feedback)) and self.phase != RETRACT:
+                self._fault(t_s, why)
             elif feedback_stale and self.phase != RETRACT:
                 age = (t_s - self._feedback.t_s) / self.dt
                 why = self.last_invalid_feedback_reason
@@ -439,14 +507,45 @@ class Controller:
         s = self.settings
         if float(self.normal @ pos) - self.top_z <= s.approach_slow_distance_m:
             return
+        if t_s - self._arm.t_s <= self._stale_after_s:
+            bias = _window_mean(self._arm_history, t_s, s.ft_bias_window_s)
+            if bias is not None:
+                self.arm_bias_n = bias
         if t_s - self._measured.t_s <= self._stale_after_s:
-            since = t_s - s.ft_bias_window_s
-            upto = [(t, f) for t, f in self._measured_history if t <= t_s]
-            window = [f for t, f in upto if t > since] or [f for _, f in upto[-1:]]
-            if window:
-                self.ft_bias_n = math.fsum(window) / len(window)
+            bias = _window_mean(self._measured_history, t_s, s.ft_bias_window_s)
+            if bias is not None:
+                self.ft_bias_n = bias
         elif s.feedback == "ft" and t_s - self._feedback.t_s <= self._stale_after_s:
             self.ft_bias_n = self._feedback.value
+
+    def _independent_channels(self, t_s: float, feedback: float | None) -> str:
+        """Why the channels that do not need the F/T sensor trip now ("" if they do not): the
+        arm's force estimate, the tool's rotation, clipped audio (docs/controller.md)."""
+        s = self.settings
+        if t_s - self._arm.t_s <= self._stale_after_s:
+            arm = self._arm.value - self.arm_bias_n
+            if arm > s.arm_force_limit_n:
+                return (f"the arm's TCP force estimate {arm:.1f} N exceeds controller.arm_force_limit_n "
+                        f"{s.arm_force_limit_n:g} N")
+            if (s.arm_disagreement_n > 0.0 and feedback is not None and self.phase in (APPROACH, CONTACT, GRIND)
+                    and arm - feedback > s.arm_disagreement_n):
+                return (f"the arm's TCP force estimate {arm:.1f} N exceeds the {s.feedback} feedback "
+                        f"{feedback:.1f} N by more than controller.arm_disagreement_n {s.arm_disagreement_n:g} N: "
+                        "the feedback does not see the load (a speed-controlled tool? a wrong model?)")
+        tool = self._tool
+        if t_s - tool.t_s <= self._stale_after_s:
+            free = self.free_speed_hz or s.tool_free_speed_hz
+            if (s.stall_speed_ratio > 0.0 and tool.peak_to_floor >= s.stall_min_peak_to_floor
+                    and tool.hz < s.stall_speed_ratio * free):
+                return (f"the tool turns at {tool.hz:.0f} Hz, {100.0 * tool.hz / free:.0f} % of its free speed "
+                        f"{free:.0f} Hz (below controller.stall_speed_ratio {s.stall_speed_ratio:g}): overloaded, "
+                        "on its way to the stall")
+            if (s.feedback != "ft" and self.phase in (APPROACH, CONTACT, GRIND)
+                    and tool.clipped_fraction > s.clip_trip_fraction):
+                return (f"the microphone clips: {100.0 * tool.clipped_fraction:.1f} % of the samples at full scale "
+                        f"(above controller.clip_trip_fraction {s.clip_trip_fraction:g}); the spectrum is not the "
+                        "tool's")
+        return ""
 
     def _begin_pass(self, index: int, t_s: float) -> None:
         self.pass_index = index

@@ -8,7 +8,8 @@ measured force is delivered and the trace's ``measured_n`` is NaN); pass ``feedb
 the loop on anything else (an estimator core, a corrupted signal); a feedback value with ``force_n`` and
 ``valid`` (an estimator core's ``Estimate``) is delivered with its validity, as the controller
 service passes a ``ForceEstimate``'s. ``deliver`` lets a test drop or corrupt inputs per
-tick to exercise the safety layer exactly as lost messages would.
+tick to exercise the safety layer exactly as lost messages would. The arm's own force estimate
+(``obs.arm_wrench``, when the cell has one) is delivered too.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ class Delivery:
     feedback_n: float | None = None
     measured_n: float | None = None
     feedback_valid: bool = True  # False: an invalid estimate arrived (the controller rejects it)
+    arm_n: float | None = None  # the arm's own normal force estimate (None: none arrived)
 
 
 @dataclass
@@ -50,6 +52,12 @@ class Trace:
         return {name: np.asarray(getattr(self, name)) for name in
                 ("t_s", "phase", "fn_true_n", "measured_n", "tcp_pos_m", "tcp_vel_cmd_m_s", "ref_pos_m",
                               "dq_cmd_rad_s")}
+
+
+def _arm(obs) -> float | None:
+    """The arm's normal force estimate of an observation (``ArmWrench``); None from a cell without one."""
+    arm = getattr(obs, "arm_wrench", None)
+    return None if arm is None else arm.normal_force_n
 
 
 def _measured(obs) -> float | None:
@@ -74,9 +82,9 @@ class ClosedLoop:
     def _deliver(self, obs, deliver: Callable[[object], Delivery] | None) -> None:
         value = self.feedback(obs)
         if value is not None and hasattr(value, "valid") and hasattr(value, "force_n"):
-            d = Delivery(True, float(value.force_n), _measured(obs), bool(value.valid))
+            d = Delivery(True, float(value.force_n), _measured(obs), bool(value.valid), _arm(obs))
         else:
-            d = Delivery(True, value, _measured(obs))
+            d = Delivery(True, value, _measured(obs), arm_n=_arm(obs))
         if deliver is not None:
             d = deliver(obs, d)
         if d.robot_state:
@@ -85,6 +93,8 @@ class ClosedLoop:
             self.controller.update_feedback(obs.t, d.feedback_n, d.feedback_valid)
         if d.measured_n is not None:
             self.controller.update_measured_force(obs.t, d.measured_n)
+        if d.arm_n is not None:
+            self.controller.update_arm_force(obs.t, d.arm_n)
 
     def request(self, request: JobRequest) -> JobStatus:
         return self.controller.handle_request(request, self.obs.t)

@@ -1,7 +1,8 @@
 """``afrg controller``: the Zenoh adapter around :class:`afrg_controller.controller.Controller`.
 
-Subscribes to the robot state, the measured wrench and (for ``feedback = acoustic|baseline``)
-the force estimate; publishes one :class:`JointCommand` per tick on ``robot/command``; serves
+Subscribes to the robot state, the measured wrench, the arm's own wrench estimate, the PSD
+frames and the tool's free speed (the safety channels independent of the F/T sensor) and (for
+``feedback = acoustic|baseline``) the force estimate; publishes one :class:`JointCommand` per tick on ``robot/command``; serves
 job requests on the ``job/control`` queryable (a :class:`JobRequest` in, a :class:`JobStatus`
 back) and publishes job events on ``job/events``.
 
@@ -24,7 +25,8 @@ from typing import Callable
 import numpy as np
 
 from afrg_shared.codec import fit_text
-from afrg_shared.messages import ForceEstimate, JobRequest, JobStatus, JointCommand, RobotState, Wrench
+from afrg_shared.messages import (ArmWrench, ForceEstimate, FreeSpeed, JobRequest, JobStatus, JointCommand, PsdFrame,
+                                  RobotState, Wrench)
 from afrg_shared.runtime import Service, configure_logging
 
 from .config import ControllerConfig
@@ -60,6 +62,10 @@ class ControllerNode:
         self.events = service.publisher(service.keys.job_events, block=True)
         service.subscribe(service.keys.robot_state, RobotState, self._on_robot_state)
         service.subscribe(service.keys.force_measured, Wrench, self._on_wrench)
+        # the safety channels that need no F/T sensor: the arm's force estimate, the tool's sound
+        service.subscribe(service.keys.force_arm, ArmWrench, self._on_arm_wrench)
+        service.subscribe(service.keys.audio_psd, PsdFrame, self._on_psd)
+        service.subscribe(service.keys.tool_free_speed, FreeSpeed, self._on_free_speed)
         if self.estimator_name is not None:
             service.subscribe(service.keys.force_estimate, ForceEstimate, self._on_estimate)
         service.serve(service.keys.job_control, JobRequest, self._on_job_request, refusal=self._refusal)
@@ -101,6 +107,18 @@ class ControllerNode:
             self.core.update_measured_force(self._stamp(msg.tick), msg.normal_force_n)
         if self.estimator_name is None:
             self._on_feedback(msg.tick, msg.normal_force_n, True)
+
+    def _on_arm_wrench(self, msg: ArmWrench) -> None:
+        with self.lock:
+            self.core.update_arm_force(self._stamp(msg.tick), msg.normal_force_n)
+
+    def _on_psd(self, msg: PsdFrame) -> None:
+        with self.lock:
+            self.core.update_psd(self._stamp(msg.tick), msg.psd, msg.f_start_hz, msg.df_hz, msg.clipped_fraction)
+
+    def _on_free_speed(self, msg: FreeSpeed) -> None:
+        with self.lock:
+            self.core.update_free_speed(msg.hz, msg.applied)
 
     def _on_estimate(self, msg: ForceEstimate) -> None:
         if msg.estimator != self.estimator_name:

@@ -21,6 +21,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from afrg_shared.spectrum import peak_frequency
+
 from .confidence import DEFAULT_MIN_CONFIDENCE, REASON_BELOW, ConfidenceRule, ConfidenceTracker
 from .core import FILLING_REASON, Estimate, gated
 
@@ -41,19 +43,6 @@ class PeakTrackerParams:
             raise ValueError(f"df_hz must be > 0 and f_start_hz finite, got {self.df_hz}, {self.f_start_hz}")
         if self.gate_hz <= 0 or self.reacquire_frames < 1 or self.median_frames < 1:
             raise ValueError("gate_hz must be > 0, reacquire_frames and median_frames >= 1")
-
-
-def peak_frequency(psd: np.ndarray, f_start_hz: float, df_hz: float, subbin: bool = True) -> float:
-    """Frequency of the dominant bin of one PSD frame (with parabolic sub-bin interpolation)."""
-    p = np.asarray(psd, dtype=np.float64)
-    k = int(np.argmax(p))
-    offset = 0.0
-    if subbin and 0 < k < p.size - 1:
-        a, b, c = np.log(p[k - 1 : k + 2] + 1e-6)
-        denom = a - 2.0 * b + c
-        if denom < 0:  # a proper maximum
-            offset = float(np.clip(0.5 * (a - c) / denom, -0.5, 0.5))
-    return f_start_hz + (k + offset) * df_hz
 
 
 class PeakTracker:

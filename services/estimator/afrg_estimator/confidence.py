@@ -34,6 +34,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from afrg_shared.spectrum import peak_frequencies
+
 #: Default ``estimator.min_confidence``: below it an estimate is published invalid. Nominal
 #: held-out frames score 1.0 on every check but for rare frames; see docs/estimator.md.
 DEFAULT_MIN_CONFIDENCE = 0.5
@@ -80,26 +82,6 @@ class ConfidenceRule:
         from dataclasses import replace
 
         return replace(self, hold_frames=max(1, int(hold_frames)))
-
-
-def peak_frequencies(frames: np.ndarray, f_start_hz: float, df_hz: float) -> np.ndarray:
-    """Dominant-bin frequency of each frame of ``(N, F)`` with parabolic sub-bin interpolation on
-    log power (the same as :func:`afrg_estimator.baseline.peak_frequency`, vectorised)."""
-    p = np.asarray(frames, dtype=np.float64)
-    n, f = p.shape
-    k = np.argmax(p, axis=1)
-    offset = np.zeros(n)
-    inner = (k > 0) & (k < f - 1)
-    if inner.any():
-        rows = np.flatnonzero(inner)
-        kk = k[rows]
-        a, b, c = (np.log(p[rows, kk + d] + 1e-6) for d in (-1, 0, 1))
-        denom = a - 2.0 * b + c
-        ok = denom < 0
-        off = np.zeros(rows.size)
-        off[ok] = np.clip(0.5 * (a[ok] - c[ok]) / denom[ok], -0.5, 0.5)
-        offset[rows] = off
-    return f_start_hz + (k + offset) * df_hz
 
 
 def ood_scores(frames: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:

@@ -23,8 +23,10 @@ import numpy as np
 
 from afrg_shared import cell as shared_cell
 from afrg_shared.cell import SURFACE_NORMAL, tcp_in_flange
-from afrg_shared.messages import MAX_FORCE_N, AudioChunk, Message, ProcessTruth, RobotState, Wrench
+from afrg_shared.messages import MAX_FORCE_N, ArmWrench, AudioChunk, Message, ProcessTruth, RobotState, Wrench
 
+from .arm_wrench import ArmWrenchModel
+from .faults import FaultSchedule
 from .ft_sensor import FtSensor
 from .model import CellModel, build_cell_model
 from .process import GrindingProcess, numpy_sum
@@ -57,10 +59,10 @@ class Observation:
     """
 
     __slots__ = ("tick", "t", "_state", "_ft", "_sound", "_process", "_depth_m",
-                 "_robot_state", "_wrench", "_audio", "_truth")
+                 "_robot_state", "_wrench", "_audio", "_truth", "_arm", "_arm_wrench")
 
     def __init__(self, tick: int, t: float, state: tuple, ft: tuple, sound: tuple, process: tuple,
-                 depth_m: np.ndarray) -> None:
+                 depth_m: np.ndarray, arm: tuple | None = None) -> None:
         self.tick = tick
         self.t = t
         self._state = state  # (q, dq, tcp position, tcp rotation matrix row-major): lists
@@ -69,6 +71,8 @@ class Observation:
         self._process = process  # ProcessTruth's scalars, in its field order
         self._depth_m = depth_m  # not written to again (GrindingProcess.share_depth)
         self._robot_state = self._wrench = self._audio = self._truth = None
+        self._arm = arm  # the arm's TCP wrench estimate (force, torque, normal force); None: none
+        self._arm_wrench = None
 
     def _tcp_quat(self) -> np.ndarray:
         quat = np.empty(4)
@@ -86,6 +90,13 @@ class Observation:
         reading, normal_force = self._ft
         return Wrench(seq=self.tick, t=t, tick=self.tick, force_n=np.array(reading[:3]),
                       torque_nm=np.array(reading[3:]), normal_force_n=normal_force)
+
+    def _make_arm_wrench(self, t: float) -> ArmWrench | None:
+        if self._arm is None:
+            return None
+        force, torque, normal = self._arm
+        return ArmWrench(seq=self.tick, t=t, tick=self.tick, force_n=np.array(force), torque_nm=np.array(torque),
+                         normal_force_n=normal, source="robot_sim")
 
     def _make_audio(self, t: float) -> AudioChunk:
         _, fs, start_sample, samples = self._sound
@@ -136,6 +147,14 @@ class Observation:
         return self._wrench
 
     @property
+    def arm_wrench(self) -> ArmWrench | None:
+        """The arm's own TCP wrench estimate (``arm_wrench.enabled``; None without it or at a
+        singular pose)."""
+        if self._arm_wrench is None:
+            self._arm_wrench = self._make_arm_wrench(self.t)
+        return self._arm_wrench
+
+    @property
     def audio(self) -> AudioChunk:
         if self._audio is None:
             self._audio = self._make_audio(self._sound[0])
@@ -158,14 +177,17 @@ class Observation:
         """
         return tuple(self.iter_messages(stamp_s))
 
-    def iter_messages(self, stamp_s: float | None = None) -> Iterator[Message]:
+    def iter_messages(self, stamp_s: float | None = None, *, arm: bool = False) -> Iterator[Message]:
         """:meth:`messages` one at a time, each built when it is reached: a publisher sends the
-        audio chunk (the head of the lock-step chain) before the other three are built."""
+        audio chunk (the head of the lock-step chain) before the other three are built. With
+        ``arm``, the arm's ``ArmWrench`` comes before the ``RobotState`` (when the tick has one)."""
         if stamp_s is None:
             yield self.audio
             if self._ft is not None:
                 yield self.wrench
             yield self.truth
+            if arm and self.arm_wrench is not None:
+                yield self.arm_wrench
             yield self.robot_state
             return
         _, fs, _, samples = self._sound
@@ -173,6 +195,8 @@ class Observation:
         if self._ft is not None:
             yield self._make_wrench(stamp_s)
         yield self._make_truth(stamp_s)
+        if arm and self._arm is not None:
+            yield self._make_arm_wrench(stamp_s)
         yield self._make_robot_state(stamp_s)
 
 
@@ -241,6 +265,11 @@ class SimulatedCell:
         #: observation carries a Wrench (the sensor is still built, so the other streams' noise is
         #: drawn as with it, but never sampled)
         self.has_ft = bool(scenario.ft_sensor.enabled)
+        #: whether the arm publishes its own TCP wrench estimate (``arm_wrench.enabled``)
+        self.has_arm_wrench = bool(scenario.arm_wrench.enabled)
+        self.faults = FaultSchedule(scenario.faults, self.sample_rate_hz)
+        self._jacp = np.zeros((3, self.model.nv))
+        self._jacr = np.zeros((3, self.model.nv))
         self._normal_list = self._normal.tolist()
         self._tcp_in_flange_list = self._tcp_in_flange.tolist()
         friction = np.array([0.0, -1.0, 0.0])
@@ -273,7 +302,11 @@ class SimulatedCell:
         d.ctrl[:] = 0.0
         mujoco.mj_forward(m, d)
         self.process.reset()
-        ft_seq, mic_seq = np.random.SeedSequence(self.scenario.seed).spawn(2)
+        # (a third child for the arm's estimate: the first two streams are those of spawn(2))
+        ft_seq, mic_seq, arm_seq = np.random.SeedSequence(self.scenario.seed).spawn(3)
+        self.arm_wrench_model = ArmWrenchModel(self.scenario.arm_wrench, np.random.default_rng(arm_seq))
+        self.faults.reset()
+        self._tau_c_nominal = getattr(self.process, "tau_c", 0.0)
         # the offsets' stream is a child of the noise stream's seed (the noise stays as it was)
         self.ft_sensor = FtSensor(self.scenario.ft_sensor, np.random.default_rng(ft_seq),
                                   effects=self.scenario.effects, drift_rng=np.random.default_rng(ft_seq.spawn(1)[0]))
@@ -377,6 +410,8 @@ class SimulatedCell:
         tcp_end = self._tcp_xpos.tolist()
 
         t0 = self.tick * self.period_s
+        if self.faults.enabled:
+            self._apply_fault(t0)
         dt = self.substep_s
         n = self.n_substeps
         fn_rows, ft_rows = self._fn, self._ft
@@ -416,9 +451,30 @@ class SimulatedCell:
             st.joint_speeds_rad_s = self._read_dq()
             st.q_rad = self._read_q()
             samples = self.microphone.render(self._omega, self._power, fn_rows, s1 - s0, st)
-        return self._observe(self._delayed(samples), s0)
+        samples = self._delayed(samples)
+        if self.faults.active != "none":
+            samples = self.faults.samples(samples)
+        return self._observe(samples, s0 + self.faults.sample_offset)
 
     # ------------------------------------------------------------------ views
+
+    def _apply_fault(self, t0: float) -> None:
+        """The fault schedule's state for the period from ``t0`` (scenario ``[faults]``)."""
+        kind = self.faults.update(t0, self.process.in_contact)
+        if hasattr(self.process, "tau_c"):
+            brake = self.scenario.faults.stall_brake_torque_ratio * self.process.tau_s if kind == "stall" else 0.0
+            self.process.tau_c = self._tau_c_nominal + brake
+
+    def _arm_estimate(self) -> tuple | None:
+        """The arm's TCP wrench estimate of this tick (``ArmWrenchModel``), as plain values."""
+        m, d, cm = self.model, self.data, self.cell_model
+        mujoco.mj_jacSite(m, d, self._jacp, self._jacr, cm.tcp_site)
+        jac = np.vstack([self._jacp[:, cm.dof_adr], self._jacr[:, cm.dof_adr]])
+        force, torque = self.arm_wrench_model.step(jac, self._force_world, self._read_dq(), self.period_s)
+        if not (np.isfinite(force).all() and np.isfinite(torque).all()):
+            return None
+        normal = float(self._normal @ force)
+        return force.tolist(), torque.tolist(), normal
 
     def _delayed(self, samples: np.ndarray) -> np.ndarray:
         """``samples`` through the audio chain's fixed delay (the same number out as in)."""
@@ -480,7 +536,8 @@ class SimulatedCell:
              proc.removed_volume_mm3, self._depth_x0_m, self._depth_dx_m, proc.supply_ratio,
              proc.winding_temperature_c, proc.radius_m, proc.wear_flat_fraction, proc.loading,
              proc.specific_energy_j_m3 / 1e9, proc.contact_fraction),
-            proc.share_depth())  # copy-on-write: converted to mm when the truth is built
+            proc.share_depth(),  # copy-on-write: converted to mm when the truth is built
+            self._arm_estimate() if self.has_arm_wrench else None)
 
 
 def _list_reader(values: np.ndarray, index: np.ndarray):

@@ -32,7 +32,9 @@ from afrg_shared.cell import CellGeometry
 from afrg_shared.config import ConfigError, load_config, section, setting
 from afrg_shared.ur5 import MAX_JOINT_SPEED_RAD_S
 
+from .arm_wrench import ArmWrenchSettings
 from .effects import EffectsSettings
+from .faults import FaultSettings
 from .ft_sensor import FtSensorSettings
 from .sound import MicrophoneSettings
 from .units import UnitSpread
@@ -223,6 +225,8 @@ class Scenario:
     arm: ArmSettings = section(ArmSettings)
     microphone: MicrophoneSettings = section(MicrophoneSettings)
     audio_clock: AudioClockSettings = section(AudioClockSettings)
+    arm_wrench: ArmWrenchSettings = section(ArmWrenchSettings)
+    faults: FaultSettings = section(FaultSettings)
 
     def __post_init__(self) -> None:
         if self.material not in MATERIALS:

@@ -19,7 +19,7 @@ import numpy as np
 
 from afrg_shared.config import RuntimeSettings, section, setting
 from afrg_shared.keys import validate_name
-from afrg_shared.messages import JointCommand
+from afrg_shared.messages import ArmWrench, JointCommand
 from afrg_shared.runtime import Service, configure_logging
 
 from .cell import CommandError, Observation, SimulatedCell
@@ -96,6 +96,7 @@ class RobotSimRunner:
         # in Observation.iter_messages' order; a cell without F/T sensor has no Wrench to publish
         published = (keys.audio_raw, *((keys.force_measured,) if self.cell.has_ft else ()), keys.process_truth,
                      keys.robot_state)
+        self._arm_pub = svc.loop_publisher(keys.force_arm) if self.cell.has_arm_wrench else None
         self._pubs = [svc.loop_publisher(k) for k in published]
         svc.subscribe(keys.robot_command, JointCommand, lambda c: self.inbox.put(c, self.tick))
         svc.add_stats("ticks", lambda: self.tick)
@@ -111,8 +112,9 @@ class RobotSimRunner:
     def _publish(self, obs: Observation, wall_t: float | None = None) -> None:
         # real time (wall_t given): stamped with monotonic wall time; each message is built
         # when its turn comes, so the audio chunk leaves before the other three are built
-        for pub, msg in zip(self._pubs, obs.iter_messages(wall_t)):
-            pub.put(msg)
+        pubs = iter(self._pubs)
+        for msg in obs.iter_messages(wall_t, arm=self._arm_pub is not None):
+            (self._arm_pub if isinstance(msg, ArmWrench) else next(pubs)).put(msg)
 
     def _command_vector(self, cmd: JointCommand | None) -> np.ndarray:
         if cmd is None:
