@@ -10,8 +10,12 @@ grinding pass but does not define them; these are the definitions used everywher
 * transient: from ``transient_start_s`` (default the start of the pass) to the window. Give
   the start of the approach when contact is detected from a lagging feedback (the acoustic
   estimate): the measured force may have risen before the controller saw contact;
-* ``rise_time_s`` = time from the first sample ≥ 10 % of F* to the first ≥ 90 % of F*, from
-  the start of the transient (NaN if F never reaches 90 %);
+* ``rise_time_s`` = time from the first sample ≥ 10 % of F* to the first ≥ 90 % of F* that
+  the force then *holds* for ``rise_hold_s`` (0.1 s), from the start of the transient (NaN if
+  F never does). The hold keeps the contact impact out: the spike of a touch-down may cross
+  90 % for a few milliseconds and fall back, and whether one sample of it lands above the line
+  depends on when the feedback happens to be sampled (lock-step and real time differed by
+  0.5 s on the same job); the rise the controller produces is the one that stays;
 * ``overshoot_pct`` = 100 · max(0, max(F̃) − F*) / F* over the transient,
   with F̃ a 5-sample moving average so that sensor noise alone does not count as overshoot;
 * ``max_force_n`` over the transient and the pass.
@@ -29,7 +33,8 @@ METRIC_NAMES = ("steady_state_error_n", "force_std_n", "rise_time_s", "overshoot
 
 def force_metrics(t_s: np.ndarray, force_n: np.ndarray, target_n: float, settle_s: float = 1.0,
                   start_s: float | None = None, end_s: float | None = None,
-                  smooth_samples: int = 5, transient_start_s: float | None = None) -> dict[str, float]:
+                  smooth_samples: int = 5, transient_start_s: float | None = None,
+                  rise_hold_s: float = 0.1) -> dict[str, float]:
     """The metrics of one pass (see the module docstring).
 
     Parameters
@@ -44,6 +49,8 @@ def force_metrics(t_s: np.ndarray, force_n: np.ndarray, target_n: float, settle_
         The pass within the trace (default: all of it); ``t`` is measured from ``start_s``.
     transient_start_s
         Where the rise and the overshoot are looked for (default ``start_s``); may be earlier.
+    rise_hold_s
+        How long the force must stay at or above 90 % of F* for its crossing to end the rise.
     """
     t = np.asarray(t_s, dtype=float)
     f = np.asarray(force_n, dtype=float)
@@ -72,9 +79,14 @@ def force_metrics(t_s: np.ndarray, force_n: np.ndarray, target_n: float, settle_
         out["mean_force_n"] = float(fw.mean())
         out["window_s"] = float(t[window][-1] - t[window][0])
     lo_hit = np.flatnonzero(f >= 0.1 * target_n)
-    hi_hit = np.flatnonzero(f >= 0.9 * target_n)
+    above = f >= 0.9 * target_n
+    hi_hit, below = np.flatnonzero(above), np.flatnonzero(~above)
     if lo_hit.size and hi_hit.size:
-        out["rise_time_s"] = float(t[hi_hit[0]] - t[lo_hit[0]])
+        # the first sample below 90 % after each crossing: held if it comes rise_hold_s later (or never)
+        fall_t = np.append(t[below], np.inf)[np.searchsorted(below, hi_hit)]
+        held = np.flatnonzero(fall_t - t[hi_hit] >= rise_hold_s)
+        if held.size:
+            out["rise_time_s"] = float(t[hi_hit[held[0]]] - t[lo_hit[0]])
     transient = f[~window] if (~window).any() else f
     k = min(smooth_samples, transient.size)
     smooth = np.convolve(transient, np.ones(k) / k, mode="valid")

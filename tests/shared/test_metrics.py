@@ -85,3 +85,17 @@ def test_rmse_and_linearity():
     assert line_residual_mm(x, 0.2 + 3 * x) == pytest.approx(0.0, abs=1e-12)
     with pytest.raises(ValueError):
         rmse(np.zeros(2), np.zeros(3))
+
+
+def test_a_contact_spike_that_falls_back_does_not_end_the_rise():
+    """A 20 ms touch-down spike over 90 % of F*, then the real rise: the rise ends where the
+    force stays, whichever sample of the spike the feedback happened to catch."""
+    t = np.arange(0, 5, 0.002)
+    rise = 3.0 * np.clip((t - 0.1) / 0.5, 0.0, 1.0)  # 0 -> 3 N from 0.1 s to 0.6 s
+    spike = np.where((t >= 0.1) & (t < 0.12), 3.5, 0.0)
+    m = force_metrics(t, np.maximum(rise, spike), 3.0)
+    assert m["rise_time_s"] == pytest.approx(0.8 * 0.5 + 0.05, abs=0.005)  # from the spike's 10 % to 90 % held
+    assert force_metrics(t, np.maximum(rise, spike), 3.0, rise_hold_s=0.0)["rise_time_s"] < 0.01  # the old rule
+    # a crossing the force holds to the end of a short trace still counts
+    short = t < 0.65
+    assert math.isfinite(force_metrics(t[short], rise[short], 3.0, settle_s=0.5)["rise_time_s"])
