@@ -183,3 +183,65 @@ def test_without_netft_an_acoustic_job_runs_to_done_and_no_wrench_is_published(e
         session.close()
         robot.close()
     assert robot.exit_code == 0
+
+
+def test_the_robots_own_tcp_force_is_published_and_trips_the_controller_whatever_the_audio_says(endpoint, processes):
+    # no F/T sensor; the "audio" (ForceEstimates of the fake's contact force) stays plausible while
+    # getActualTCPForce reports 20 N: the controller's last-resort limit (15 N) ends the job
+    from afrg_shared.messages import ArmWrench
+
+    controller = processes.start("controller", afrg_argv("controller", "--listen", endpoint, "--feedback", "acoustic",
+                                                         "--set", REALTIME,
+                                                         "--set", "controller.realtime_watchdog_periods=10",
+                                                         "--set", "controller.arm_disagreement_n=0"))
+    robot = InProcessRobotUr(endpoint, "robot_ur.arm.stale_command_periods=10", "robot_ur.netft.enabled=false")
+    receive = robot.fake.receive
+    session = open_session(ZenohSettings(connect=[endpoint]))
+    events = JobEvents(session, KEYS)
+    arm: list[ArmWrench] = []
+    sub = session.declare_subscriber(KEYS.force_arm, lambda s: arm.append(ArmWrench.decode(s.payload.to_bytes())))
+    estimates = session.declare_publisher(KEYS.force_estimate)
+    stop = threading.Event()
+
+    def estimator() -> None:
+        seq = 0
+        while not stop.wait(0.01):
+            seq += 1
+            robot.fake.world.sensor_wrench(time.monotonic())
+            estimates.put(ForceEstimate(seq=seq, t=time.monotonic(), tick=max(robot.stats()["ticks"], 0),
+                                        force_n=min(float(robot.fake.world.fn), 3.0), estimator="psdregnet",
+                                        valid=True).encode())
+
+    feeder = threading.Thread(target=estimator, daemon=True)
+    feeder.start()
+    try:
+        # UR base frame = world turned by pi about z: the base x of the robot's answer is world -x
+        receive.tcp_force = [0.5, 0.0, 0.0, 0.0, 0.0, 0.0]
+        assert wait_for(lambda: len(arm) > 5, 30.0, 0.02)
+        assert arm[-1].source == "ur_rtde" and arm[-1].force_n.tolist() == [-0.5, 0.0, 0.0]
+        assert arm[-1].normal_force_n == 0.0
+        status = request_job(session, KEYS, JobRequest(seq=1, t=0.0, action="start", target_force_n=3.0,
+                                                       duration_s=20.0), ready_timeout_s=60.0)
+        assert status.state == "approach", (status.reason, controller.output()[-2000:])
+        states: list[str] = []
+
+        def on_event(event) -> None:
+            states.append(event.state)
+            if event.state == "grind":  # the surface normal is world (and base) +z
+                receive.tcp_force = [0.5, 0.0, 20.0, 0.0, 0.0, 0.0]
+
+        final = events.wait_final(status.job_id, timeout_s=60.0, on_event=on_event, accepted=True)
+        assert final is not None and final.state == "failed", (final, controller.output()[-2000:])
+        assert "grind" in states, states
+        assert "arm's TCP force estimate 20.0 N" in final.reason and "arm_force_limit_n 15 N" in final.reason, \
+            final.reason
+        assert any(m.normal_force_n == 20.0 for m in arm)
+    finally:
+        stop.set()
+        feeder.join(timeout=2.0)
+        estimates.undeclare()
+        sub.undeclare()
+        events.close()
+        session.close()
+        robot.close()
+    assert robot.exit_code == 0

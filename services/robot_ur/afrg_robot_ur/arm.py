@@ -81,6 +81,7 @@ class ArmReceive(Protocol):
     def getActualQ(self) -> list[float]: ...
     def getActualQd(self) -> list[float]: ...
     def getActualTCPPose(self) -> list[float]: ...
+    def getActualTCPForce(self) -> list[float]: ...
     def isConnected(self) -> bool: ...
     def getSafetyMode(self) -> int: ...
 
@@ -240,6 +241,9 @@ class ArmState:
     t_s: float
     q_rad: np.ndarray
     dq_rad_s: np.ndarray
+    #: the controller's TCP wrench estimate [Fx, Fy, Fz, Tx, Ty, Tz] in its base frame
+    #: (``getActualTCPForce``); None when not read or not a finite 6-vector
+    tcp_force: np.ndarray | None = None
 
 
 @dataclass
@@ -258,6 +262,7 @@ class DriverCounters:
 
     periods: int = 0
     commands: int = 0
+    invalid_tcp_force: int = 0
     speedj_calls: int = 0
     clamped: int = 0
     rate_limited: int = 0
@@ -451,7 +456,18 @@ class UrArmDriver:
                 self.counters.safety_mode_changes += 1
                 log.warning("robot safety mode changed from %s to %s", self.safety_mode, mode)
             self.safety_mode = mode
-        return ArmState(self.clock(), q, dq)
+        return ArmState(self.clock(), q, dq, self._read_tcp_force())
+
+    def _read_tcp_force(self) -> np.ndarray | None:
+        """The robot's own TCP wrench estimate; a malformed one is counted and left out (a coarse
+        safety channel: its absence must not stop the arm)."""
+        if not self.settings.publish_tcp_force:
+            return None
+        force = np.asarray(self.receive.getActualTCPForce(), dtype=float).reshape(-1)
+        if force.shape != (6,) or not np.isfinite(force).all():
+            self.counters.invalid_tcp_force += 1
+            return None
+        return force
 
     def _limit(self, dq: np.ndarray) -> np.ndarray:
         """Clamp to the speed limit (direction kept), then limit the change per period."""

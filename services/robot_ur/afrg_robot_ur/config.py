@@ -70,6 +70,13 @@ class ArmSettings:
     payload_cog_m: tuple[float, ...] = setting((0.0, 0.0, 0.05), lo=-0.5, hi=0.5,
                                                help="centre of gravity of the payload, flange frame")
     set_tcp: bool = setting(True, help="send the TCP of robot_ur.geometry to the robot (setTcp)")
+    publish_tcp_force: bool = setting(True, help="read the controller's own TCP wrench estimate (getActualTCPForce) "
+                                                 "every period and publish it as ArmWrench on force/arm (the "
+                                                 "controller's last-resort force limit)")
+    tcp_force_sign: float = setting(1.0, choices=(1.0, -1.0),
+                                    help="+1: getActualTCPForce is the force the work exerts on the tool (pressing "
+                                         "the tool down by hand raises ArmWrench.normal_force_n); -1: the opposite "
+                                         "convention (docs/real-cell.md)")
     tcp_check_tolerance_m: float = setting(
         0.005, lo=0.0, hi=0.1,
         help="at start, warn if the robot's own TCP position differs from the URDF model's by more "

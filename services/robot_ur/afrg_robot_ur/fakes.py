@@ -300,6 +300,8 @@ class FakeRtdeReceive(_Recorder):
         self.robot_mode = ROBOT_MODE_RUNNING
         self.t0 = arm.clock()
         self.q_override: list[float] | None = None  # e.g. NaNs, to test the driver's checks
+        #: what getActualTCPForce answers (UR base frame); a test sets it
+        self.tcp_force: list[float] = [0.0] * 6
 
     def isConnected(self) -> bool:
         self._call("isConnected")
@@ -319,6 +321,10 @@ class FakeRtdeReceive(_Recorder):
         if self.model is None:
             return [0.0] * 6
         return self.model.ur_base_pose(self.arm.read()[0])
+
+    def getActualTCPForce(self) -> list[float]:
+        self._call("getActualTCPForce")
+        return list(self.tcp_force)
 
     def getTimestamp(self) -> float:
         self._call("getTimestamp")

@@ -10,7 +10,9 @@ Same keys, messages and job API as robot_sim in real-time mode (docs/architectur
   (:class:`afrg_robot_ur.arm.UrArmDriver`);
 * ``force/measured``: one :class:`Wrench` per ``netft.publish_rate_hz`` period, the mean of the
   sensor's records since the previous one, bias and tool weight removed, tick = the latest arm
-  tick. A silent sensor publishes nothing, so the controller's watchdog sees the gap.
+  tick. A silent sensor publishes nothing, so the controller's watchdog sees the gap;
+* ``force/arm``: one :class:`ArmWrench` per arm period with the state (``arm.publish_tcp_force``):
+  the controller's own TCP wrench estimate (``getActualTCPForce``) turned into the world frame.
 
 There is no lock-step: a real arm does not wait. ``robot_ur.backend = "fake"`` runs the
 fakes of :mod:`afrg_robot_ur.fakes` in-process (kinematic arm, spring contact, NetFT server on
@@ -30,15 +32,15 @@ from typing import Callable
 
 import numpy as np
 
-from afrg_shared.cell import tcp_in_flange
+from afrg_shared.cell import SURFACE_NORMAL, tcp_in_flange
 from afrg_shared.config import ConfigError
-from afrg_shared.messages import JointCommand, RobotState
+from afrg_shared.messages import ArmWrench, JointCommand, RobotState
 from afrg_shared.runtime import Service, configure_logging
 
 from .arm import (ArmControl, ArmError, ArmReceive, ControllerInfo, RtdeMissing, UrArmDriver, check_controller,
                   connect_rtde, read_controller_info)
 from .config import RobotUrConfig
-from .model import ArmModel
+from .model import UR_BASE_IN_WORLD, ArmModel
 from .netft import NetFtClient, ToolGravity, rpy_matrix, tare, wrench_message
 
 SERVICE_NAME = "robot_ur"
@@ -104,6 +106,7 @@ class RobotUrRunner:
         keys = svc.keys
         self._state_pub = svc.loop_publisher(keys.robot_state)
         self._wrench_pub = svc.loop_publisher(keys.force_measured)
+        self._arm_pub = svc.loop_publisher(keys.force_arm) if rs.arm.publish_tcp_force else None
         svc.subscribe(keys.robot_command, JointCommand, self.driver.submit)
         svc.add_stats("ticks", lambda: self.tick)
         svc.add_stats("rate_hz", lambda: self.driver.frequency_hz)
@@ -188,6 +191,8 @@ class RobotUrRunner:
             step = self.driver.run_period()
             if step.state is not None:
                 self._publish_state(step.state.q_rad, step.state.dq_rad_s, step.state.t_s)
+                if step.state.tcp_force is not None and self._arm_pub is not None:
+                    self._publish_tcp_force(step.state.tcp_force, step.state.t_s)
             if self.driver.fault is not None:
                 return
 
@@ -198,6 +203,15 @@ class RobotUrRunner:
         self._state_pub.put(RobotState(seq=self.tick, t=max(t_s, 0.0), tick=self.tick, q_rad=q,
                                        dq_rad_s=np.clip(dq, -10.0, 10.0), tcp_pos_m=pos,
                                        tcp_quat_wxyz=ArmModel.quat_wxyz(rot)))
+
+    def _publish_tcp_force(self, wrench_base: np.ndarray, t_s: float) -> None:
+        """The robot's TCP wrench estimate (UR base frame) as an ArmWrench in the world frame."""
+        sign = self.config.robot_ur.arm.tcp_force_sign
+        force = sign * (UR_BASE_IN_WORLD @ wrench_base[:3])
+        torque = sign * (UR_BASE_IN_WORLD @ wrench_base[3:])
+        self._arm_pub.put(ArmWrench(seq=self.tick, t=max(t_s, 0.0), tick=self.tick, force_n=force, torque_nm=torque,
+                                    normal_force_n=float(np.asarray(SURFACE_NORMAL, dtype=float) @ force),
+                                    source="ur_rtde"))
 
     # ------------------------------------------------------------------ the F/T loop (own thread)
 
