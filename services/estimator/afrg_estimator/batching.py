@@ -32,6 +32,7 @@ import torch
 
 from afrg_shared.messages import ForceEstimate, PsdFrame
 
+from .confidence import frame_scores
 from .core import Estimate, Pending, PsdRegNetEstimator, StreamingEstimator, make_estimator
 from .modelfile import ModelBundle
 
@@ -129,15 +130,25 @@ class CellEstimators:
     def estimate(self, batch: Sequence[tuple[str, PsdFrame]]) -> list[Outcome]:
         """One outcome per frame, in order; a cell's frames are taken in the order given."""
         outcomes: list[Outcome | None] = [None] * len(batch)
-        pending: list[tuple[int, CellState, PsdFrame, Pending]] = []  # frames waiting for the network
-        stacks: list[np.ndarray] = []
-        for i, (cell, frame) in enumerate(batch):
-            st = self.state(cell)
+        states = [self.state(cell) for cell, _ in batch]
+        problems: list[ValueError | None] = []
+        for _, frame in batch:
             try:
                 self.band.check(frame)
-                push = getattr(st.estimator, "push", None)
-                est = st.estimator.step(frame.psd, frame.gap, frame.tick) if push is None else \
-                    push(frame.psd, frame.gap, frame.tick)
+                problems.append(None)
+            except FrameBandMismatch as exc:
+                problems.append(exc)
+        scores = self._scores(batch, states, problems)
+        pending: list[tuple[int, CellState, PsdFrame, Pending]] = []  # frames waiting for the network
+        stacks: list[np.ndarray] = []
+        for i, ((cell, frame), st) in enumerate(zip(batch, states)):
+            try:
+                if problems[i] is not None:
+                    raise problems[i]
+                if i in scores:
+                    est = st.estimator.push(frame.psd, frame.gap, frame.tick, scores=scores[i])
+                else:
+                    est = st.estimator.step(frame.psd, frame.gap, frame.tick)
             except ValueError as exc:  # band, shape or NaN: this frame alone is unusable
                 st.estimator.reset()  # the stack must not mix these frames with later ones
                 st.unusable += 1
@@ -158,6 +169,17 @@ class CellEstimators:
             for (i, st, frame, rated), zi in zip(pending, z):
                 outcomes[i] = Outcome(batch[i][0], self._message(st, frame, st.estimator.finish(float(zi), rated)))
         return outcomes  # type: ignore[return-value]
+
+    @staticmethod
+    def _scores(batch, states, problems) -> dict[int, dict[str, np.ndarray]]:
+        """The confidence checks' scores of every usable frame of PSDRegNet cells, computed in
+        one vectorised call (each row is what the frame alone gives), by batch index."""
+        rows = [i for i, (st, bad) in enumerate(zip(states, problems))
+                if bad is None and isinstance(st.estimator, PsdRegNetEstimator) and not batch[i][1].gap]
+        if not rows:
+            return {}
+        s = frame_scores(states[rows[0]].estimator.confidence_rule, np.stack([batch[i][1].psd for i in rows]))
+        return {i: {k: v[j : j + 1] for k, v in s.items()} for j, i in enumerate(rows)}
 
     def _message(self, st: CellState, frame: PsdFrame, est: Estimate) -> ForceEstimate:
         st.seq += 1

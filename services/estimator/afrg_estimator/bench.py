@@ -5,6 +5,8 @@
 - PSD encode + PSDRegNet per frame (SPEC target p99 <= 0.5 ms), when ``afrg_audio.encoder`` exists.
 - With ``--train-stacks N``: the paper's training on N synthetic stacks, extrapolated to 5 epochs
   of 140,000 stacks (1400 s at 100 Hz); target <= 2 min on 2 cores.
+- With ``--cells N[,N..]`` instead: one estimator for many cells (batched throughput beside the
+  GEMM rate, real-time latency over Zenoh; :mod:`afrg_estimator.bench_cells`).
 """
 
 from __future__ import annotations
@@ -49,8 +51,15 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--train-stacks", type=int, default=0,
                         help="also time training on this many synthetic stacks (0 = skip)")
     parser.add_argument("--train-threads", type=int, default=2)
+    parser.add_argument("--cells", metavar="N[,N..]",
+                        help="instead: one estimator for N cells each (batched throughput, real-time latency)")
+    parser.add_argument("--seconds", type=float, default=5.0, help="with --cells: real-time seconds per N")
+    parser.add_argument("--rate-hz", type=float, default=100.0, help="with --cells: each cell's frame rate")
+    parser.add_argument("--threads", type=int, default=1, help="with --cells: intra-op threads (GEMM rate too)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
+    if args.cells:
+        return _bench_cells(args)
 
     import torch
 
@@ -122,6 +131,27 @@ def main(argv: list[str]) -> int:
 
     table = format_table(["what", "p50 ms", "p99 ms", "n", "target"], rows)
     table += f"\n\ntorch {torch.__version__}, intra-op threads for inference: 1"
+    report("estimator", figures, table, args.json)
+    return 0
+
+
+def _bench_cells(args) -> int:
+    from afrg_shared.bench import format_table, report
+
+    from .bench_cells import COLUMNS, run
+
+    try:
+        counts = [int(n) for n in args.cells.split(",")]
+    except ValueError:
+        counts = []
+    if not counts or min(counts) < 1:
+        print(f"afrg bench estimator: --cells {args.cells!r} must be positive integers, e.g. 1,8", file=sys.stderr)
+        return 2
+    figures, rows = run(_bundle(args.model), args.model, counts, args.seconds, args.rate_hz, max(1, args.threads))
+    table = format_table(COLUMNS, rows)
+    table += (f"\n\nPSDRegNet {figures['flop_per_frame'] / 1e6:.2f} MFLOP per frame; GEMM on {figures['threads']} "
+              f"thread(s) (torch.mm 1024^2 fp32) {figures['gemm_peak_gflop_s']:.1f} GFLOP/s in this run; real time "
+              f"{args.seconds:g} s per N at {args.rate_hz:g} Hz over Zenoh (late: estimate after one period)")
     report("estimator", figures, table, args.json)
     return 0
 

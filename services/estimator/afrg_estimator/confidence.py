@@ -165,11 +165,13 @@ class ConfidenceTracker:
     def reset(self) -> None:
         self._since_silent = math.inf
 
-    def step(self, psd: np.ndarray, gap: bool = False) -> tuple[float, str]:
+    def step(self, psd: np.ndarray, gap: bool = False, scores: Mapping[str, np.ndarray] | None = None
+             ) -> tuple[float, str]:
+        """``scores``: this frame's :func:`frame_scores` (one row), when computed with others'."""
         if gap:
             self.reset()
             return 0.0, "audio gap"
-        s = frame_scores(self.rule, np.asarray(psd, dtype=np.float64)[None, :])
+        s = scores if scores is not None else frame_scores(self.rule, np.asarray(psd, dtype=np.float64)[None, :])
         self._since_silent = 0 if s["silence"][0] < 1.0 else self._since_silent + 1
         values = [1.0, 0.0 if self._since_silent < self.rule.hold_frames else 1.0,
                   float(s["peak_floor"][0]), float(s["peak_range"][0]), float(s["ood"][0])]

@@ -13,7 +13,7 @@ Every estimate carries a confidence in [0, 1] and, when low, a reason
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Mapping, Protocol
 
 import numpy as np
 import torch
@@ -149,11 +149,13 @@ class PsdRegNetEstimator:
         with torch.inference_mode():
             return self.finish(float(self._forward(self._input)[0]), est)
 
-    def push(self, psd: np.ndarray, gap: bool = False, tick: int | None = None) -> Estimate | Pending:
+    def push(self, psd: np.ndarray, gap: bool = False, tick: int | None = None,
+             scores: Mapping[str, np.ndarray] | None = None) -> Estimate | Pending:
         """:meth:`step` up to the network: the estimate when it needs none (gap, stack filling),
         else a :class:`Pending`: :attr:`stack` is then the network's input, and
-        :meth:`finish` makes the estimate from its output. Raises ``ValueError`` for a frame of
-        the wrong shape or with NaN/Inf (state kept)."""
+        :meth:`finish` makes the estimate from its output. ``scores``: the frame's
+        :func:`~afrg_estimator.confidence.frame_scores`, if rated together with other frames.
+        Raises ``ValueError`` for a frame of the wrong shape or with NaN/Inf (state kept)."""
         psd = np.asarray(psd, dtype=np.float32)
         if psd.shape != (self.n_bins,):
             raise ValueError(f"a PSD frame must have shape ({self.n_bins},), got {psd.shape}")
@@ -166,7 +168,7 @@ class PsdRegNetEstimator:
         if gap:
             self._confidence.step(psd, gap=True)
             return Estimate(0.0, False, 0.0, "audio gap")
-        conf, reason = self._confidence.step(psd)
+        conf, reason = self._confidence.step(psd, scores=scores)
         self._stack[:, :-1] = self._stack[:, 1:]  # numpy handles the overlapping copy
         self._stack[:, -1] = psd
         self._filled = min(self._filled + 1, self.stack_len)
