@@ -52,7 +52,7 @@ class ControllerSettings:
     arm_force_limit_n: float = setting(15.0, lo=1.0, hi=500.0,
                                        help="the arm's own TCP force estimate (ArmWrench on force/arm, biased at "
                                             "each pass start) above this -> retract, whatever the audio says")
-    arm_disagreement_n: float = setting(3.5, lo=0.0, hi=500.0,
+    arm_disagreement_n: float = setting(4.0, lo=0.0, hi=500.0,
                                         help="approach, contact, grind: the arm's force estimate above the feedback "
                                              "by more than this -> retract (the feedback does not see the load: a "
                                              "speed-controlled tool, a wrong model); 0 = off")

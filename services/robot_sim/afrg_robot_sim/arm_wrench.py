@@ -35,13 +35,13 @@ class ArmWrenchSettings:
     """Scenario section ``[arm_wrench]``: the arm's current-based TCP wrench estimate."""
 
     enabled: bool = setting(True, help="publish the arm's TCP wrench estimate (ArmWrench on force/arm)")
-    joint_torque_noise_nm: list[float] = setting(default_factory=lambda: [0.8, 0.8, 0.5, 0.25, 0.25, 0.25],
+    joint_torque_noise_nm: list[float] = setting(default_factory=lambda: [0.5, 0.5, 0.3, 0.15, 0.15, 0.15],
                                                  lo=0.0, hi=20.0,
                                                  help="white noise per joint and sample, 1 sigma, before the filter")
     joint_torque_bias_nm: list[float] = setting(default_factory=lambda: [2.0, 2.0, 1.2, 0.6, 0.6, 0.6],
                                                 lo=0.0, hi=50.0,
                                                 help="constant bias per joint, 1 sigma (drawn once from the seed)")
-    joint_friction_error_nm: list[float] = setting(default_factory=lambda: [0.3, 0.3, 0.2, 0.1, 0.1, 0.1],
+    joint_friction_error_nm: list[float] = setting(default_factory=lambda: [0.15, 0.15, 0.1, 0.05, 0.05, 0.05],
                                                    lo=0.0, hi=20.0,
                                                    help="friction-compensation error per joint, with the sign of "
                                                         "its speed")
