@@ -9,7 +9,6 @@ own process, a short fixed-point job), as tests/stack/test_up.py does for the ce
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -18,7 +17,7 @@ import pytest
 
 from afrg_shared.config import ConfigError
 from afrg_shared.messages import JobStatus
-from afrg_shared.procs import ManagedProcess, afrg_argv, free_port, wait_for
+from up_process import run_afrg_up
 from afrg_stack import collect as collect_mod
 from afrg_stack import up
 from afrg_stack.cellrun import CellRunSpec, check_ft_feedback, run_in_process
@@ -133,20 +132,9 @@ def test_the_summary_without_a_wrench_scores_on_the_true_force_and_says_so():
 @pytest.mark.timeout(600)
 def test_afrg_up_no_ft_grinds_on_acoustic_feedback_with_no_wrench_and_scores_on_the_true_force(stack_model,
                                                                                                tmp_path, capsys):
-    out = tmp_path / "up"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = ManagedProcess("afrg-up", afrg_argv(
-        "up", "--no-ft", "--job", "fixed-point", "--duration-s", "4", "--feedback", "acoustic",
-        "--target-force-n", "3", "--model", str(stack_model), "--router-listen", endpoint, "--out", str(out),
-        "--timeout-s", "400",
-    ), log_dir=tmp_path / "logs")
-    try:
-        assert wait_for(lambda: not proc.alive(), 540.0, 0.5), f"afrg up did not finish:\n{proc.output()[-3000:]}"
-        log = proc.output()
-        assert proc.popen.returncode == 0, log[-3000:]
-    finally:
-        proc.stop()
-    summary = json.loads((out / "summary.json").read_text())
+    run = run_afrg_up(tmp_path, "--no-ft", "--job", "fixed-point", "--duration-s", "4", "--feedback", "acoustic",
+                      "--target-force-n", "3", "--model", str(stack_model), "--timeout-s", "400")
+    summary, log, out = run.summary, run.log, run.out
     assert summary["job_state"] == "done" and summary["feedback"] == "acoustic", summary
     assert summary["ft_sensor"] is False
     # no Wrench was published: nothing measured, so no figure on the F/T force

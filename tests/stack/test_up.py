@@ -8,14 +8,13 @@ gone when it exits.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from pathlib import Path
 
 import pytest
 
-from afrg_shared.procs import ManagedProcess, afrg_argv, free_port, wait_for
+from up_process import run_afrg_up
 
 SUMMARY_FIELDS = ("feedback", "target_force_n", "steady_state_error_n", "force_std_n", "rise_time_s",
                   "overshoot_pct", "max_true_force_n", "estimate_rmse_n", "mean_depth_mm", "realtime_factor",
@@ -39,21 +38,10 @@ def processes_mentioning(text: str) -> list[int]:
 
 @pytest.mark.timeout(600)
 def test_afrg_up_grinds_with_acoustic_feedback_writes_its_outputs_and_stops_every_process(stack_model, tmp_path):
-    out = tmp_path / "up"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    up = ManagedProcess("afrg-up", afrg_argv(
-        "up", "--job", "fixed-point", "--duration-s", "4", "--feedback", "acoustic", "--target-force-n", "3",
-        "--model", str(stack_model), "--router-listen", endpoint, "--out", str(out), "--timeout-s", "400",
-    ), log_dir=tmp_path / "logs")
-    try:
-        assert wait_for(lambda: not up.alive(), 540.0, 0.5), f"afrg up did not finish:\n{up.output()[-3000:]}"
-        log = up.output()
-        assert up.popen.returncode == 0, log[-3000:]
-    finally:
-        up.stop()
-
+    run = run_afrg_up(tmp_path, "--job", "fixed-point", "--duration-s", "4", "--feedback", "acoustic",
+                      "--target-force-n", "3", "--model", str(stack_model), "--timeout-s", "400")
+    summary, log, out, endpoint = run.summary, run.log, run.out, run.endpoint
     assert f"router endpoint {endpoint}" in log
-    summary = json.loads((out / "summary.json").read_text())
     missing = [k for k in SUMMARY_FIELDS if k not in summary]
     assert not missing, missing
     assert summary["feedback"] == "acoustic" and summary["job_state"] == "done"

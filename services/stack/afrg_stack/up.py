@@ -6,6 +6,13 @@ controller's job API, waits for its result, writes ``OUT/summary.json``, ``OUT/r
 the rerun recording ``OUT/run.rrd``, then stops every process by PID. Any service can instead be
 an already running one (``--external NAME``): it must join the router endpoint printed at
 start (or given with ``--router-listen``).
+
+With ``--cells N`` it runs N simulated cells side by side (``cell0`` .. ``cell<N-1>``, named after
+``--cell``), each with its own robot_sim, audio and controller, one estimator for all of them
+(``afrg estimator --cells``) and one telemetry bridge recording every cell; every cell grinds the
+same job at once. ``summary.json`` then holds ``cells``, one summary per cell with the keys of a
+single cell's (the top-level keys are the first cell's, as with one cell);
+``report.png`` is the first cell's, ``report-<cell>.png`` each other's.
 """
 
 from __future__ import annotations
@@ -36,6 +43,8 @@ from .launch import start_router, stop_all, wait_for_services
 from .recorder import StreamRecorder, plot_report, summarize
 
 SERVICES = ("robot_sim", "audio", "estimator", "controller", "telemetry")
+#: Services of which one process serves every cell (the others run once per cell).
+SHARED_SERVICES = ("estimator", "telemetry")
 TERMINAL_STATES = {"done", "failed", "refused", "stopped"}
 
 
@@ -61,6 +70,7 @@ class UpOptions:
     timeout_s: float = 900.0
     free_speed: bool = False
     no_ft: bool = False  # a simulated cell without F/T sensor (robot_sim.scenario.ft_sensor.enabled = false)
+    cells: int = 1  # simulated cells side by side, sharing one estimator
 
     def __post_init__(self) -> None:
         if self.feedback not in FEEDBACK_SOURCES:
@@ -76,11 +86,24 @@ class UpOptions:
         for name in self.external:
             if name not in SERVICES:
                 raise ConfigError(f"external = {name!r} is not one of {list(SERVICES)}")
+        if not 1 <= self.cells <= 64:
+            raise ConfigError(f"cells = {self.cells} is out of range [1, 64]")
+        CellKeys(self.cell)  # a legal cell name
+        if self.cells > 1 and self.external:
+            raise ConfigError("--external runs with one cell only (--cells 1)")
+
+    @property
+    def cell_names(self) -> tuple[str, ...]:
+        """The cells of the run: ``cell`` alone, or N cells named after it (``cell0`` .. ``cellN-1``)."""
+        if self.cells == 1:
+            return (self.cell,)
+        prefix = self.cell.rstrip("0123456789") or self.cell
+        return tuple(f"{prefix}{i}" for i in range(self.cells))
 
 
-def service_argv(name: str, opts: UpOptions, endpoint: str) -> list[str]:
-    """The command line that runs service ``name`` for this run."""
-    common = ["--connect", endpoint, "--cell", opts.cell,
+def service_argv(name: str, opts: UpOptions, endpoint: str, cell: str | None = None) -> list[str]:
+    """The command line that runs service ``name`` for ``cell`` (default: the first) of this run."""
+    common = ["--connect", endpoint, "--cell", cell or opts.cell_names[0],
               *(["--listen", opts.service_listen] if opts.service_listen else []),
               "--set", f'time.mode="{"realtime" if opts.realtime else "lockstep"}"',
               "--set", f"time.control_rate_hz={opts.control_rate_hz}"]
@@ -98,11 +121,15 @@ def service_argv(name: str, opts: UpOptions, endpoint: str) -> list[str]:
     if name == "estimator":
         kind = "baseline" if opts.feedback == "baseline" else "psdregnet"
         extra = ["--kind", kind] + (["--model", opts.model] if opts.model else [])
+        if opts.cells > 1:
+            extra += ["--cells", ",".join(opts.cell_names)]
         return afrg_argv("estimator", *common, *extra)
     if name == "controller":
         return afrg_argv("controller", *common, "--set", f'controller.feedback="{opts.feedback}"')
     if name == "telemetry":
         extra = ["--save", str(opts.out / "run.rrd")]
+        if opts.cells > 1:
+            extra += ["--set", f'telemetry.cells="{opts.cell_names[0].rstrip("0123456789")}*"']
         if opts.rerun_connect:
             extra += ["--rerun-connect", opts.rerun_connect]
         return afrg_argv("telemetry", *common, *extra)
@@ -150,50 +177,87 @@ def health_name(service: str) -> str:
 
 
 def run(opts: UpOptions) -> dict:
-    """Run the stack and one job; return the summary (also written to ``opts.out``)."""
+    """Run the stack and one job per cell; return the summary (also written to ``opts.out``)."""
     opts = with_scenario_ft(opts)
     opts.out.mkdir(parents=True, exist_ok=True)
     endpoint = opts.router_listen or f"tcp/127.0.0.1:{free_port()}"
-    keys = CellKeys(opts.cell)
+    cells = opts.cell_names
     logs = opts.out / "logs"
     procs: list[ManagedProcess] = []
     print(f"afrg up: router endpoint {endpoint}  (outside Zenoh clients can join with --connect {endpoint})")
     session = None
     try:
-        procs.append(start_router(endpoint, opts.cell, logs))
+        procs.append(start_router(endpoint, cells[0], logs))
         session = open_session(ZenohSettings(connect=[endpoint]))
-        started = [s for s in SERVICES if s not in opts.external and s not in skipped_services(opts)]
+        skipped = skipped_services(opts)
+        started = [s for s in SERVICES if s not in opts.external and s not in skipped]
         for name in started:
-            procs.append(ManagedProcess(name, service_argv(name, opts, endpoint), log_dir=logs))
-        wanted = {health_name(s) for s in SERVICES if s not in skipped_services(opts)}
-        alive = wait_for_services(session, keys, wanted, procs, 180.0)
-        print(f"afrg up: services ready: {', '.join(sorted(alive))}")
+            for cell in cells[:1] if name in SHARED_SERVICES else cells:
+                label = name if opts.cells == 1 else f"{name}-{cell}"
+                procs.append(ManagedProcess(label, service_argv(name, opts, endpoint, cell), log_dir=logs))
+        for cell in cells:  # the shared services hold a token on every cell they serve
+            wanted = {health_name(s) for s in SERVICES if s not in skipped and (s != "telemetry" or cell == cells[0])}
+            alive = wait_for_services(session, CellKeys(cell), wanted, procs, 180.0)
+        print(f"afrg up: services ready{f' on {len(cells)} cells' if len(cells) > 1 else ''}: "
+              f"{', '.join(sorted(alive))}")
+        runs = [CellRun(session, opts, cell) for cell in cells]
+        for cell_run in runs:
+            cell_run.start()
+        summaries = [cell_run.finish(session, endpoint) for cell_run in runs]
+        summary = {**summaries[0], "cells": summaries}
+        (opts.out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
+        for cell_run, cell_summary in zip(runs, summaries):
+            name = "report.png" if cell_run is runs[0] else f"report-{cell_run.cell}.png"
+            plot_report(cell_run.recorder.trace, cell_summary, opts.out / name)
+        return summary
+    finally:
+        stop_all(procs, session)
 
-        recorder = StreamRecorder(session, keys)
-        job_id = f"up-{int(time.time())}"
-        request = JobRequest(seq=1, t=0.0, action="start", job_id=job_id, job=opts.job,
+
+class CellRun:
+    """One cell's job in a run: submitted, recorded, summarised."""
+
+    def __init__(self, session, opts: UpOptions, cell: str) -> None:
+        self.opts = opts
+        self.cell = cell
+        self.keys = CellKeys(cell)
+        self.recorder = StreamRecorder(session, self.keys)
+        self.session = session
+        self.job_id = ""
+        self.wall0 = 0.0
+
+    def start(self) -> None:
+        opts = self.opts
+        self.job_id = f"up-{int(time.time())}-{self.cell}" if opts.cells > 1 else f"up-{int(time.time())}"
+        request = JobRequest(seq=1, t=0.0, action="start", job_id=self.job_id, job=opts.job,
                              target_force_n=opts.target_force_n, duration_s=opts.duration_s,
                              length_m=opts.length_m, feed_rate_m_s=opts.feed_rate_m_s)
-        reply = request_job(session, keys, request, ready_timeout_s=30.0)
+        reply = request_job(self.session, self.keys, request, ready_timeout_s=30.0)
         if reply.state in ("refused", "failed"):
-            raise RuntimeError(f"job refused: {reply.reason}")
-        print(f"afrg up: job {job_id} ({opts.job}, {opts.target_force_n} N, {opts.feedback} feedback"
+            raise RuntimeError(f"job refused{f' on {self.cell}' if opts.cells > 1 else ''}: {reply.reason}")
+        print(f"afrg up: job {self.job_id} ({opts.job}, {opts.target_force_n} N, {opts.feedback} feedback"
               f"{', no F/T sensor' if opts.no_ft else ''}) {reply.state}")
-        wall0 = time.monotonic()
+        self.wall0 = time.monotonic()
+
+    def finish(self, session, endpoint: str) -> dict:
+        """Wait for the job's end; the cell's summary."""
+        opts = self.opts
         # An accepted job is never refused later: a "refused" event for this id is an earlier
         # attempt made while the stack was still starting (request_job asked again).
-        final = recorder.wait_for_status(job_id, TERMINAL_STATES - {"refused"}, opts.timeout_s)
-        wall = time.monotonic() - wall0
-        recorder.close()
+        final = self.recorder.wait_for_status(self.job_id, TERMINAL_STATES - {"refused"}, opts.timeout_s)
+        wall = time.monotonic() - self.wall0
+        self.recorder.close()
         if final is None:
-            raise RuntimeError(f"job {job_id} did not finish within {opts.timeout_s} s")
+            raise RuntimeError(f"job {self.job_id} did not finish within {opts.timeout_s} s")
         geometry = CellGeometry()
-        summary = summarize(recorder.trace, job_id, opts.target_force_n, geometry.workpiece_start_x_m,
+        trace = self.recorder.trace
+        summary = summarize(trace, self.job_id, opts.target_force_n, geometry.workpiece_start_x_m,
                             geometry.workpiece_length_m)
-        sim_stats = query_stats(session, keys, health_name("robot_sim")) or {}
-        times = sorted(recorder.trace.t_of_tick.values())
+        sim_stats = query_stats(session, self.keys, health_name("robot_sim")) or {}
+        times = sorted(trace.t_of_tick.values())
         sim_span = (times[-1] - times[0]) if len(times) > 1 else 0.0
         summary.update({
+            "cell": self.cell,
             "feedback": opts.feedback,
             # false: no F/T sensor (--no-ft), the force metrics are the true_* keys
             "ft_sensor": not opts.no_ft,
@@ -206,14 +270,10 @@ def run(opts: UpOptions) -> dict:
             "wall_time_s": wall,
             # lock-step: ticks whose command did not come in time; real time: late periods
             "missed_ticks": int(sim_stats.get("lockstep_misses", 0)) + int(sim_stats.get("late_periods", 0)),
-            "invalid_messages": recorder.trace.invalid,
+            "invalid_messages": trace.invalid,
             "router_endpoint": endpoint,
         })
-        (opts.out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
-        plot_report(recorder.trace, summary, opts.out / "report.png")
         return summary
-    finally:
-        stop_all(procs, session)
 
 
 def stop_children_on_sigterm() -> None:
@@ -276,6 +336,8 @@ def _run(argv: list[str]) -> int:
     p.add_argument("--router-listen", metavar="ENDPOINT", help="router endpoint (default: a free loopback port)")
     p.add_argument("--model", metavar="FILE", help="PSDRegNet model file (default: the shipped one)")
     p.add_argument("--cell", default="cell0")
+    p.add_argument("--cells", type=int, default=1, metavar="N",
+                   help="N simulated cells side by side (cell0..cellN-1), one shared estimator")
     p.add_argument("--service-listen", metavar="ENDPOINT",
                    help="where the started services listen for peer links (default an ephemeral loopback "
                         "port; across hosts give an address the other hosts reach, e.g. tcp/10.0.0.5:0)")
@@ -293,17 +355,18 @@ def _run(argv: list[str]) -> int:
                      realtime=a.realtime, control_rate_hz=a.control_rate_hz, out=a.out,
                      rerun_connect=a.rerun_connect, router_listen=a.router_listen, model=a.model, cell=a.cell,
                      external=tuple(a.external), service_listen=a.service_listen, timeout_s=a.timeout_s,
-                     free_speed=a.free_speed, no_ft=a.no_ft)
+                     free_speed=a.free_speed, no_ft=a.no_ft, cells=a.cells)
     stop_children_on_sigterm()
     try:
         summary = run(opts)
     except RuntimeError as exc:
         print(f"afrg up: {exc}", file=sys.stderr)
         return 1
-    print("afrg up: summary")
-    print(format_summary(summary))
+    for cell_summary in summary["cells"]:
+        print("afrg up: summary" + (f" of {cell_summary['cell']}" if opts.cells > 1 else ""))
+        print(format_summary(cell_summary))
     print(f"afrg up: wrote {opts.out / 'summary.json'}, {opts.out / 'report.png'}, {opts.out / 'run.rrd'}")
-    return 0 if summary["job_state"] == "done" else 1
+    return 0 if all(c["job_state"] == "done" for c in summary["cells"]) else 1
 
 
 COMMAND = Command("run the whole cell on loopback and one grinding job (summary, report, rerun recording)", _run)
