@@ -318,6 +318,10 @@ class TimeSettings:
     # long; they only bound how long a dead peer can stall the cell.
     lockstep_timeout_s: float = setting(5.0, lo=0.001, hi=60.0,
                                         help="robot_sim waits this long for a tick's command")
+    # Pipelined lock-step (docs/architecture.md): command i uses the feedback of tick i - 1, as a
+    # real cell's does, so the estimator works on tick i while the simulator steps.
+    feedback_delay_ticks: int = setting(0, lo=0, hi=1,
+                                        help="lock-step: command i uses the force feedback of tick i - this")
 
 
 @dataclass(frozen=True)

@@ -23,11 +23,15 @@ KEYS = CellKeys("cell0")
 class LockstepPlantDriver:
     """Publishes tick i's Wrench and RobotState, waits for JointCommand(tick=i), steps."""
 
-    def __init__(self, session, estimates: tuple[tuple[str, float | None], ...] = ()) -> None:
+    def __init__(self, session, estimates: tuple[tuple[str, float | None], ...] = (),
+                 estimate_after_command: bool = False) -> None:
         """``estimates``: (estimator name, fixed force or None for the true force) published as
-        ForceEstimate after each RobotState, like the audio -> estimator chain does."""
+        ForceEstimate after each RobotState, like the audio -> estimator chain does (with
+        ``estimate_after_command`` only once the tick's command is in: an estimator slower
+        than the controller, which pipelined lock-step does not wait for)."""
         self.session = session
         self.estimates = estimates
+        self.estimate_after_command = estimate_after_command
         self._estimate = session.declare_publisher(KEYS.force_estimate)
         self.plant = SpringContactPlant(substeps=2)
         self.commands: dict[int, JointCommand] = {}
@@ -52,10 +56,8 @@ class LockstepPlantDriver:
         while not self.stop.is_set():
             self._wrench.put(obs.wrench.encode())
             self._state.put(obs.robot_state.encode())
-            for name, value in self.estimates:
-                force = self.plant.fn if value is None else value
-                self._estimate.put(ForceEstimate(seq=obs.tick, t=obs.t, tick=obs.tick, force_n=force,
-                                                 estimator=name, valid=True).encode())
+            if not self.estimate_after_command:
+                self._publish_estimates(obs)
             with self.cond:
                 got = self.cond.wait_for(lambda: obs.tick in self.commands or self.stop.is_set(), 0.5)
                 cmd = self.commands.pop(obs.tick, None)
@@ -65,11 +67,19 @@ class LockstepPlantDriver:
                 self.misses += 1
                 time.sleep(0.01)  # controller not up yet: re-publish the same tick
                 continue
+            if self.estimate_after_command:
+                self._publish_estimates(obs)
             dq = np.array(cmd.dq_rad_s)
             self.max_abs_dq = max(self.max_abs_dq, float(np.abs(dq).max()))
             self.nonzero_commands += bool(np.any(dq != 0.0))
             obs = self.plant.step(dq)
             self.tick = obs.tick
+
+    def _publish_estimates(self, obs) -> None:
+        for name, value in self.estimates:
+            force = self.plant.fn if value is None else value
+            self._estimate.put(ForceEstimate(seq=obs.tick, t=obs.t, tick=obs.tick, force_n=force,
+                                             estimator=name, valid=True).encode())
 
     def close(self) -> None:
         self.stop.set()
@@ -79,11 +89,13 @@ class LockstepPlantDriver:
 
 @pytest.fixture
 def stack(endpoint, processes, request):
-    feedback, estimates = getattr(request, "param", ("ft", ()))
+    feedback, estimates, *pipelined = getattr(request, "param", ("ft", ()))
+    extra = ["--set", "time.feedback_delay_ticks=1", "--set", "controller.feedback_wait_s=10"] if pipelined else \
+        ["--set", "controller.feedback_wait_s=0.2"]
     proc = processes.start("controller", afrg_argv("controller", "--listen", endpoint, "--feedback", feedback,
-                                                   "--set", "controller.feedback_wait_s=0.2"))
+                                                   *extra))
     session = open_session(ZenohSettings(connect=[endpoint]))
-    driver = LockstepPlantDriver(session, estimates)
+    driver = LockstepPlantDriver(session, estimates, estimate_after_command=bool(pipelined))
     events = JobEvents(session, KEYS)
     driver.thread.start()
     try:
@@ -172,3 +184,16 @@ def test_missing_feedback_in_lockstep_does_not_deadlock_and_refuses_jobs(stack):
     refused = _request(session, action="start", job_id="nofb", target_force_n=3.0)
     assert refused.state == "refused" and "feedback" in refused.reason
     assert driver.nonzero_commands == 0
+
+
+# pipelined lock-step: each estimate comes only after the command of its tick; command i waits
+# for the estimate of tick i - 1 alone, so the loop runs (serially every tick would wait the 10 s
+# controller.feedback_wait_s) and closes on one-tick-old feedback
+@pytest.mark.parametrize("stack", [("acoustic", (("psdregnet", None),), "pipelined")], indirect=True)
+def test_pipelined_lockstep_commands_tick_i_on_the_feedback_of_tick_i_minus_1(stack):
+    session, driver, events, proc = stack
+    started = _request(session, action="start", job_id="pipe", target_force_n=3.0, duration_s=2.0)
+    assert started.state == "approach", started.reason
+    final = events.wait_final("pipe", timeout_s=120.0)
+    assert final is not None and final.state == "done", (final, proc.output())
+    assert abs(final.metrics["feedback_mean_force_n"] - 3.0) < 0.3

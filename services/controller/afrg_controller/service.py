@@ -9,8 +9,12 @@ back) and publishes job events on ``job/events``.
 Lock-step (docs/architecture.md): tick ``i`` is answered once ``RobotState(tick=i)`` and the
 feedback of tick ``i`` have arrived; if the feedback does not come within
 ``controller.feedback_wait_s`` the tick is answered anyway and the core sees the feedback as
-late (it holds, and the watchdog retracts after ``watchdog_periods``). Real time: a loop on the
-wall clock steps the core every period with the latest inputs, stamped on arrival.
+late (it holds, and the watchdog retracts after ``watchdog_periods``). With
+``time.feedback_delay_ticks = 1`` (pipelined lock-step) tick ``i`` waits for the feedback of tick
+``i - 1`` instead, and the core gets each feedback sample only once the command of its tick is
+out, so command ``i`` uses exactly the feedback of tick ``i - 1`` however fast the estimate
+comes. Real time: a loop on the wall clock steps the core every period with the latest inputs,
+stamped on arrival.
 
 Zenoh callbacks only store inputs and notify; the control step runs on one worker thread, so a
 slow or blocked callback never stalls the loop and the core is never entered concurrently.
@@ -55,6 +59,9 @@ class ControllerNode:
         self.robot_state: RobotState | None = None
         self.feedback_tick = -1
         self.answered_tick = -1
+        # pipelined lock-step: feedback held back until the command after its tick's
+        self.feedback_delay = config.time.feedback_delay_ticks if self.lockstep else 0
+        self.held_feedback: dict[int, tuple[float, bool, str]] = {}
         self.now_s = 0.0
         self.cmd_seq = 0
         self.estimator_name = self.settings.feedback_estimator
@@ -85,6 +92,7 @@ class ControllerNode:
                     self.core = Controller(self.settings, self.rate_hz)
                 self.answered_tick = msg.tick - 1
                 self.feedback_tick = -1
+                self.held_feedback.clear()
             self.robot_tick = msg.tick
             self.robot_state = msg
             with self.lock:
@@ -96,6 +104,11 @@ class ControllerNode:
 
     def _on_feedback(self, tick: int, force_n: float, valid: bool, reason: str = "") -> None:
         with self.cond:
+            if self.feedback_delay:  # to the core just before the command it is for (_run_lockstep)
+                self.held_feedback[tick] = (force_n, valid, reason)
+                self.feedback_tick = max(self.feedback_tick, tick)
+                self.cond.notify_all()
+                return
             with self.lock:
                 accepted = self.core.update_feedback(self._stamp(tick), force_n, valid, reason)
             if accepted or not valid:
@@ -166,16 +179,22 @@ class ControllerNode:
                 if stop.is_set():
                     return
                 tick = self.robot_tick
+                wanted = tick - self.feedback_delay  # the feedback tick this command uses
                 # Once the feedback has been silent past the watchdog, a full wait per tick would only
                 # crawl through the retract; a short one still lets a returning upstream catch up.
-                live = tick - self.feedback_tick <= self.settings.watchdog_periods
+                live = wanted - self.feedback_tick <= self.settings.watchdog_periods
                 deadline = time.monotonic() + (wait_s if live else min(wait_s, STALE_FEEDBACK_WAIT_S))
-                while self.feedback_tick < tick and not stop.is_set():
+                while self.feedback_tick < wanted and not stop.is_set():
                     remaining = deadline - time.monotonic()
                     if remaining <= 0 or self.robot_tick > tick:
                         break  # late feedback: answer with what we have; the core holds it
                     self.cond.wait(remaining)
                 self.answered_tick = tick
+                due = sorted(k for k in self.held_feedback if k <= wanted)
+                with self.lock:
+                    for k in due:
+                        force_n, valid, reason = self.held_feedback.pop(k)
+                        self.core.update_feedback(self._stamp(k), force_n, valid, reason)
             self._step_and_publish(tick, tick / self.rate_hz)
 
     def _run_realtime(self) -> None:

@@ -3,7 +3,8 @@
 Three figures:
 
 - **lock-step real-time factor** at 100 Hz: simulated seconds per wall second while a job runs
-  (robot_sim's tick counter sampled over the run);
+  (robot_sim's tick counter sampled over the run); with ``--pipelined`` also in pipelined
+  lock-step (``time.feedback_delay_ticks = 1``), run right after, and the ratio of the two;
 - **end-to-end latency**: from a PSD frame's arrival at an observer process to the arrival of
   the joint command of the same tick (the estimator and controller hops in between);
 - **real-time missed periods** at 500 Hz: robot_sim's late-period count over a long real-time
@@ -52,8 +53,9 @@ def _start_stack(opts: UpOptions, logs: Path, services=LOOP_SERVICES):
     return procs, session, keys
 
 
-def lockstep(seconds: float, feedback: str, logs: Path) -> dict:
-    opts = UpOptions(feedback=feedback, job="fixed-point", duration_s=seconds + 30.0)
+def lockstep(seconds: float, feedback: str, logs: Path, feedback_delay_ticks: int = 0) -> dict:
+    opts = UpOptions(feedback=feedback, job="fixed-point", duration_s=seconds + 30.0,
+                     feedback_delay_ticks=feedback_delay_ticks)
     procs, session, keys = _start_stack(opts, logs)
     try:
         psd_at: dict[int, float] = {}
@@ -113,19 +115,27 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--feedback", default="acoustic", choices=("acoustic", "ft"))
     parser.add_argument("--realtime-s", type=float, default=60.0, help="wall seconds of the 500 Hz real-time run")
     parser.add_argument("--rate-hz", type=float, default=500.0)
+    parser.add_argument("--pipelined", action="store_true",
+                        help="also run the lock-step figures pipelined (time.feedback_delay_ticks = 1)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     stop_children_on_sigterm()
     logs = Path(tempfile.mkdtemp(prefix="afrg-bench-stack-"))
     ls = lockstep(args.lockstep_s, args.feedback, logs)
+    pl = lockstep(args.lockstep_s, args.feedback, logs, feedback_delay_ticks=1) if args.pipelined else None
     rt = realtime(args.realtime_s, args.rate_hz, logs) if args.realtime_s > 0 else None
     rows = [["lock-step real-time factor (100 Hz, %s feedback)" % args.feedback, f"{ls['realtime_factor']:.2f}x",
              ">= 10x"],
             ["PSD frame -> joint command latency p50", f"{ls['latency_us']['p50'] / 1e3:.2f} ms", ""],
             ["PSD frame -> joint command latency p99", f"{ls['latency_us']['p99'] / 1e3:.2f} ms", ""]]
+    if pl:
+        pl["speedup"] = pl["realtime_factor"] / ls["realtime_factor"]
+        rows += [["pipelined lock-step real-time factor (feedback of tick i - 1)", f"{pl['realtime_factor']:.2f}x",
+                  ""],
+                 ["pipelined / serial", f"{pl['speedup']:.2f}x", ">= 1.5x"]]
     if rt:
         rows.append([f"real-time missed periods at {rt['rate_hz']:.0f} Hz over {rt['seconds']:.0f} s",
                      f"{rt['missed_pct']:.3f} % ({rt['late_periods']}/{rt['periods']})", "< 0.1 %"])
-    report("stack", {"lockstep": ls, "realtime": rt, "logs": str(logs)},
+    report("stack", {"lockstep": ls, "pipelined": pl, "realtime": rt, "logs": str(logs)},
            format_table(["figure", "measured", "target"], rows), args.json)
     return 0

@@ -71,6 +71,7 @@ class UpOptions:
     free_speed: bool = False
     no_ft: bool = False  # a simulated cell without F/T sensor (robot_sim.scenario.ft_sensor.enabled = false)
     cells: int = 1  # simulated cells side by side, sharing one estimator
+    feedback_delay_ticks: int = 0  # 1: pipelined lock-step (command i uses the feedback of tick i - 1)
 
     def __post_init__(self) -> None:
         if self.feedback not in FEEDBACK_SOURCES:
@@ -86,6 +87,8 @@ class UpOptions:
         for name in self.external:
             if name not in SERVICES:
                 raise ConfigError(f"external = {name!r} is not one of {list(SERVICES)}")
+        if self.feedback_delay_ticks not in (0, 1):
+            raise ConfigError(f"feedback_delay_ticks = {self.feedback_delay_ticks} must be 0 or 1")
         if not 1 <= self.cells <= 64:
             raise ConfigError(f"cells = {self.cells} is out of range [1, 64]")
         CellKeys(self.cell)  # a legal cell name
@@ -106,7 +109,8 @@ def service_argv(name: str, opts: UpOptions, endpoint: str, cell: str | None = N
     common = ["--connect", endpoint, "--cell", cell or opts.cell_names[0],
               *(["--listen", opts.service_listen] if opts.service_listen else []),
               "--set", f'time.mode="{"realtime" if opts.realtime else "lockstep"}"',
-              "--set", f"time.control_rate_hz={opts.control_rate_hz}"]
+              "--set", f"time.control_rate_hz={opts.control_rate_hz}",
+              *(["--set", f"time.feedback_delay_ticks={opts.feedback_delay_ticks}"] if opts.feedback_delay_ticks else [])]
     if name == "robot_sim":
         extra = ["--scenario", opts.scenario] if opts.scenario else []
         if opts.seed is not None:
@@ -266,6 +270,7 @@ class CellRun:
             "job_reason": final.reason,
             "seed": opts.seed,
             "mode": "realtime" if opts.realtime else "lockstep",
+            "feedback_delay_ticks": opts.feedback_delay_ticks,
             "realtime_factor": sim_span / wall if wall > 0 else float("nan"),
             "wall_time_s": wall,
             # lock-step: ticks whose command did not come in time; real time: late periods
@@ -338,6 +343,8 @@ def _run(argv: list[str]) -> int:
     p.add_argument("--cell", default="cell0")
     p.add_argument("--cells", type=int, default=1, metavar="N",
                    help="N simulated cells side by side (cell0..cellN-1), one shared estimator")
+    p.add_argument("--feedback-delay-ticks", type=int, default=0, choices=(0, 1),
+                   help="1: pipelined lock-step, command i uses the feedback of tick i - 1 (time.feedback_delay_ticks)")
     p.add_argument("--service-listen", metavar="ENDPOINT",
                    help="where the started services listen for peer links (default an ephemeral loopback "
                         "port; across hosts give an address the other hosts reach, e.g. tcp/10.0.0.5:0)")
@@ -355,7 +362,8 @@ def _run(argv: list[str]) -> int:
                      realtime=a.realtime, control_rate_hz=a.control_rate_hz, out=a.out,
                      rerun_connect=a.rerun_connect, router_listen=a.router_listen, model=a.model, cell=a.cell,
                      external=tuple(a.external), service_listen=a.service_listen, timeout_s=a.timeout_s,
-                     free_speed=a.free_speed, no_ft=a.no_ft, cells=a.cells)
+                     free_speed=a.free_speed, no_ft=a.no_ft, cells=a.cells,
+                     feedback_delay_ticks=a.feedback_delay_ticks)
     stop_children_on_sigterm()
     try:
         summary = run(opts)
