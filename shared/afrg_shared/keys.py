@@ -50,6 +50,16 @@ def cell_of(key: str) -> str:
     return key.split("/", 2)[1]
 
 
+def estimator_group(group: str) -> str:
+    """Liveliness tokens of the estimator processes that split cells as ``group`` (one per process)."""
+    return f"afrg/_estimators/{validate_name('estimator group', group)}/*"
+
+
+def estimator_member(group: str, member: str) -> str:
+    """The liveliness token of one estimator process of ``group``."""
+    return estimator_group(group)[:-1] + validate_name("estimator member", member)
+
+
 @dataclass(frozen=True)
 class CellKeys:
     """All key expressions of one robot cell."""
@@ -79,6 +89,17 @@ class CellKeys:
     @property
     def tool_free_speed(self) -> str:
         return f"{self.root}/tool/free_speed"
+
+    @property
+    def tool_disc(self) -> str:
+        """The disc-life tracker's state (:class:`~afrg_shared.messages.DiscState`)."""
+        return f"{self.root}/tool/disc"
+
+    @property
+    def tool_disc_control(self) -> str:
+        """Queryable of the disc-life tracker: payload ``replaced`` resets it (``afrg disc
+        replaced``), ``status`` leaves it; the reply is its :class:`DiscState`."""
+        return f"{self.root}/tool/disc/control"
 
     @property
     def force_estimate(self) -> str:

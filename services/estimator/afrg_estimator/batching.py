@@ -20,6 +20,7 @@ alone is never waited for: its batch closes on arrival.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import threading
 import time
@@ -307,3 +308,39 @@ class FrameBatcher:
         """:meth:`run_once` until ``stop`` is set."""
         while not stop.is_set():
             self.run_once(poll_s)
+
+
+class CellAssignment:
+    """Which cells one estimator process of a group serves: rendezvous hashing over the live
+    members (``members``), so every member computes the same owner for a cell without talking to
+    the others, and a member's loss moves only its own cells. ``me = None``: no group, every cell
+    is this process's."""
+
+    def __init__(self, me: str | None = None) -> None:
+        self.me = me
+        self.members: set[str] = {me} if me is not None else set()
+        self._owner: dict[str, str] = {}
+        self._lock = threading.Lock()  # owns() runs on Zenoh's threads, set_members() on another
+
+    @staticmethod
+    def weight(cell: str, member: str) -> int:
+        return int.from_bytes(hashlib.blake2b(f"{cell}\0{member}".encode(), digest_size=8).digest(), "big")
+
+    def owner(self, cell: str) -> str | None:
+        if self.me is None:
+            return None
+        with self._lock:
+            owner = self._owner.get(cell)
+            if owner is None:
+                owner = self._owner[cell] = max(sorted(self.members), key=lambda m: self.weight(cell, m))
+            return owner
+
+    def owns(self, cell: str) -> bool:
+        return self.me is None or self.owner(cell) == self.me
+
+    def set_members(self, members: set[str]) -> None:
+        """The live members (this one is always among them)."""
+        if self.me is not None:
+            with self._lock:
+                self.members = set(members) | {self.me}
+                self._owner.clear()

@@ -23,7 +23,9 @@ cell's token is withdrawn with it.
 
 from __future__ import annotations
 
+import os
 import queue
+import socket
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,11 +34,11 @@ import msgpack
 import zenoh
 
 from afrg_shared.config import ConfigError, RuntimeSettings, section, setting
-from afrg_shared.keys import CellKeys, cell_of, cell_pattern, cells_key
+from afrg_shared.keys import CellKeys, cell_of, cell_pattern, cells_key, estimator_group, estimator_member, validate_name
 from afrg_shared.messages import Message, PsdFrame
 from afrg_shared.runtime import Service, TypedPublisher
 
-from .batching import CellEstimators, FrameBatcher, Outcome
+from .batching import CellAssignment, CellEstimators, FrameBatcher, Outcome
 from .confidence import DEFAULT_MIN_CONFIDENCE
 
 ESTIMATOR_KINDS = ("psdregnet", "baseline")
@@ -58,8 +60,17 @@ class EstimatorSettings:
                                             help="a batch waits at most this many control periods for the frames "
                                                  "of the cells it expects")
     max_batch: int = setting(64, lo=1, hi=256, help="frames per forward pass at most")
+    group: str = setting("", help="scale-out: the estimator processes of one group split the cells between them "
+                                  "(liveliness, rendezvous hashing; empty: serve every matching cell)")
+    member: str = setting("", help="this process's name in its group (empty: made from the host and PID)")
 
     def __post_init__(self) -> None:
+        for name, value in (("group", self.group), ("member", self.member)):
+            if value:
+                try:
+                    validate_name(f"estimator.{name}", value)
+                except ValueError as exc:
+                    raise ConfigError(str(exc)) from None
         for i, cells in enumerate(self.cells):
             try:
                 cell_pattern(cells)
@@ -116,8 +127,9 @@ class CellPresence:
             self.tokens[cell] = self.svc.session.liveliness().declare_token(CellKeys(cell).health(self.svc.name))
             self.svc.log.info("serving cell %s", cell)
 
-    def vanish(self, cell: str) -> None:
-        token = self.tokens.pop(cell, None) if cell not in self.pinned else None
+    def vanish(self, cell: str, *, moved: bool = False) -> None:
+        """The cell is gone (or, ``moved``, another member of the group serves it now)."""
+        token = self.tokens.pop(cell, None) if moved or cell not in self.pinned else None
         if token is not None:
             token.undeclare()
             self.svc.log.info("cell %s is gone", cell)
@@ -144,10 +156,16 @@ def main(config: EstimatorConfig) -> int:
     estimators, model_path = build_estimators(config.estimator)
     with Service("estimator", config) as svc:
         publishers: dict[str, TypedPublisher] = {}  # the batcher's thread alone uses them
-        events: queue.SimpleQueue = queue.SimpleQueue()  # (appear?, cell) for the main thread
+        events: queue.SimpleQueue = queue.SimpleQueue()  # (appear?, cell) or members for the main thread
         seen: set[str] = set()
         presence = CellPresence(svc, estimators)
-        watchers: list = []  # the audio tokens' liveliness subscribers
+        group = config.estimator.group
+        me = (config.estimator.member or f"{socket.gethostname()}-{os.getpid()}") if group else None
+        if me is not None:
+            me = "".join(c if c.isalnum() or c in "_-" else "-" for c in me)[:64]
+        assignment = CellAssignment(me)
+        ignored = {"frames": 0}  # frames of cells another member of the group serves
+        declared: list = []  # liveliness subscribers and the group token, undeclared at the end
 
         def publish(outcome: Outcome) -> None:
             keys = CellKeys(outcome.cell)
@@ -168,10 +186,13 @@ def main(config: EstimatorConfig) -> int:
                 svc.burst_log.warning(f"kind:{key}", f"dropped a {msg.KIND} on {key}: not a PSD frame")
                 return
             cell = cell_of(key)
-            batcher.put(cell, msg)
             if cell not in seen:
                 seen.add(cell)
                 events.put((True, cell))
+            if not assignment.owns(cell):
+                ignored["frames"] += 1
+                return
+            batcher.put(cell, msg)
 
         def on_audio_health(sample: zenoh.Sample) -> None:
             cell = cell_of(str(sample.key_expr))
@@ -180,19 +201,33 @@ def main(config: EstimatorConfig) -> int:
                 seen.discard(cell)
             events.put((sample.kind == zenoh.SampleKind.PUT, cell))
 
+        if me is not None:
+            declared.append(svc.session.liveliness().declare_token(estimator_member(group, me)))
+
+            def on_member(sample: zenoh.Sample) -> None:
+                name = str(sample.key_expr).rsplit("/", 1)[-1]
+                events.put(("member", name, sample.kind == zenoh.SampleKind.PUT))
+
+            declared.append(svc.session.liveliness().declare_subscriber(estimator_group(group), on_member,
+                                                                        history=True))
         for cells in config.served:
             if "*" not in cells:
                 presence.pinned.add(cells)
-                presence.appear(cells)
+                seen.add(cells)
+                if assignment.owns(cells):
+                    presence.appear(cells)
         for pattern in map(cell_pattern, config.served):
             svc.subscribe_any(cells_key(pattern, svc.keys.audio_psd), on_message)
-            watchers.append(svc.session.liveliness().declare_subscriber(
+            declared.append(svc.session.liveliness().declare_subscriber(
                 cells_key(pattern, svc.keys.health("audio")), on_audio_health, history=True))
             svc.queryable(cells_key(pattern, svc.keys.stats(svc.name)), presence.on_stats_query)
         svc.add_stats("estimator", lambda: estimators.name)
         svc.add_stats("valid_estimates", lambda: sum(st.valid for st in list(estimators.cells.values())))
         svc.add_stats("cells", presence.cells)
         svc.add_stats("batching", batcher.stats.figures)
+        if me is not None:
+            svc.add_stats("group", lambda: {"group": group, "member": me, "members": sorted(assignment.members),
+                                            "ignored_frames": ignored["frames"]})
         worker = threading.Thread(target=batcher.run, args=(svc.stop_event,), name="estimator-batches", daemon=True)
         worker.start()
         svc.log.info("estimating with %s from %s for %s (batches: deadline %.2f ms, at most %d frames)",
@@ -201,15 +236,31 @@ def main(config: EstimatorConfig) -> int:
         try:
             while not svc.stop_event.is_set():
                 try:
-                    appeared, cell = events.get(timeout=0.2)  # short waits keep signal handlers responsive
+                    event = events.get(timeout=0.2)  # short waits keep signal handlers responsive
                 except queue.Empty:
+                    continue
+                if event[0] == "member":
+                    _, name, alive = event
+                    members = (assignment.members | {name}) if alive else (assignment.members - {name})
+                    if members != assignment.members:
+                        assignment.set_members(members)
+                        svc.log.info("group %s: members %s", group, ", ".join(sorted(assignment.members)))
+                        for cell in sorted(seen):
+                            if assignment.owns(cell):
+                                presence.appear(cell)
+                            else:
+                                batcher.vanish(cell)
+                                presence.vanish(cell, moved=True)
+                    continue
+                appeared, cell = event
+                if appeared and not assignment.owns(cell):
                     continue
                 (presence.appear if appeared else presence.vanish)(cell)
         finally:
             svc.stop()
             batcher.wake()
             worker.join(timeout=10.0)
-            for watcher in watchers:
-                watcher.undeclare()
+            for obj in declared:
+                obj.undeclare()
             presence.close()
     return 0
