@@ -150,7 +150,8 @@ def _bench_cells(args) -> int:
     figures, rows = run(_bundle(args.model), args.model, counts, args.seconds, args.rate_hz, max(1, args.threads))
     table = format_table(COLUMNS, rows)
     table += (f"\n\nPSDRegNet {figures['flop_per_frame'] / 1e6:.2f} MFLOP per frame; GEMM on {figures['threads']} "
-              f"thread(s) (torch.mm 1024^2 fp32) {figures['gemm_peak_gflop_s']:.1f} GFLOP/s in this run; real time "
+              f"thread(s) (fastest torch.mm, 256^2-1024^2 fp32) {figures['gemm_peak_gflop_s']:.1f} GFLOP/s in this run; "
+              "real time "
               f"{args.seconds:g} s per N at {args.rate_hz:g} Hz over Zenoh (late: estimate after one period)")
     report("estimator", figures, table, args.json)
     return 0

@@ -4,10 +4,12 @@ Per number of cells N:
 
 - **Throughput** of the batching core (:class:`~afrg_estimator.batching.CellEstimators`, one
   thread, in-process): batches of one frame of each of N cells with full stacks, back to back
-  (``frames_per_s``, with the confidence checks, stacks and messages); and of the network alone
-  on the same batch. Each as achieved GFLOP/s beside the single-core GEMM rate measured in the
-  same run (``torch.mm`` of two 1024 x 1024 fp32 matrices, best of several): the network's is
-  ``gemm_fraction``, the whole core's ``core_gemm_fraction``.
+  (``frames_per_s``, with the confidence checks, stacks and messages, averaged over the run);
+  and of the network alone on the same batch (its fastest pass). Each as achieved GFLOP/s
+  beside the single-core GEMM rate (``torch.mm`` of two square fp32 matrices of 256, 512 and
+  1024, its fastest product, measured before each N; the highest of the run is the denominator): the network's
+  is ``gemm_fraction``, the whole core's ``core_gemm_fraction``. Fastest passes against fastest
+  products, so other load on the machine costs both alike.
 - **Real time over Zenoh**: ``afrg estimator --cells`` in its own process, N cells' PSD frames
   published from this process at the control rate (phases spread over the period), each
   estimate's latency from publishing its frame to receiving the estimate (one clock, this
@@ -20,6 +22,7 @@ and < 0.1 % late.
 
 from __future__ import annotations
 
+import math
 import tempfile
 import threading
 import time
@@ -47,16 +50,19 @@ def network_flop(n_bins: int = 35, stack_len: int = 40) -> int:
     return flop
 
 
-def gemm_peak_gflop_s(n: int = 1024, seconds: float = 1.0) -> float:
-    """The best fp32 GEMM rate of ``torch.mm`` on this thread count, in GFLOP/s."""
-    a, b = torch.rand(n, n), torch.rand(n, n)
+def gemm_peak_gflop_s(sizes: tuple[int, ...] = (256, 512, 1024), seconds: float = 1.0) -> float:
+    """The best fp32 GEMM rate of ``torch.mm`` on this thread count, in GFLOP/s: its fastest
+    square product of each size over ``seconds`` in all (short products find the core alone on a
+    shared machine as often as a network pass does)."""
     best = 0.0
-    end = time.perf_counter() + seconds
-    torch.mm(a, b)
-    while time.perf_counter() < end:
-        t0 = time.perf_counter()
+    for n in sizes:
+        a, b = torch.rand(n, n), torch.rand(n, n)
         torch.mm(a, b)
-        best = max(best, 2 * n**3 / (time.perf_counter() - t0) / 1e9)
+        end = time.perf_counter() + seconds / len(sizes)
+        while time.perf_counter() < end:
+            t0 = time.perf_counter()
+            torch.mm(a, b)
+            best = max(best, 2 * n**3 / (time.perf_counter() - t0) / 1e9)
     return best
 
 
@@ -97,14 +103,15 @@ def core_throughput(bundle, cells: int, seconds: float) -> dict:
         raise RuntimeError("a timed frame did not go through the network")
     x = torch.from_numpy(np.stack([st.estimator.stack for st in est.cells.values()])).unsqueeze(1)
     forward = next(iter(est.cells.values())).estimator.forward_module
-    passes, t1 = 0, time.perf_counter()
+    best, passes, t1 = math.inf, 0, time.perf_counter()
     with torch.inference_mode():
         while time.perf_counter() - t1 < seconds / 2 or passes < 3:
+            t2 = time.perf_counter()
             forward(x)
+            best = min(best, time.perf_counter() - t2)
             passes += 1
-    net_dt = time.perf_counter() - t1
     return {"cells": cells, "batches": done, "frames_per_s": done * cells / dt, "ms_per_batch": dt / done * 1e3,
-            "network_frames_per_s": passes * cells / net_dt}
+            "network_frames_per_s": cells / best}
 
 
 def realtime(model_path: str, cells: int, seconds: float, rate_hz: float, n_bins: int, threads: int = 1) -> dict:
@@ -187,13 +194,15 @@ def run(bundle, model_path: str | None, cell_counts: list[int], seconds: float, 
     set_intra_op_threads(threads)
     flop = network_flop(bundle.n_bins, bundle.stack_len)
     peak = gemm_peak_gflop_s()
-    per, rows = [], []
+    cores, per, rows = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         if model_path is None:
             model_path = str(save_model(Path(tmp) / "bench.pt", bundle.net, label_mean_n=bundle.label_mean_n,
                                         label_std_n=bundle.label_std_n, encoder_settings=bundle.encoder_settings))
         for n in cell_counts:
-            core = core_throughput(bundle, n, min(seconds, 2.0))
+            peak = max(peak, gemm_peak_gflop_s(seconds=0.5))
+            cores.append(core_throughput(bundle, n, min(seconds, 2.0)))
+        for n, core in zip(cell_counts, cores):
             gflop, net_gflop = core["frames_per_s"] * flop / 1e9, core["network_frames_per_s"] * flop / 1e9
             rt = realtime(model_path, n, seconds, rate_hz, bundle.n_bins, threads)
             per.append({**core, "gflop_s": gflop, "core_gemm_fraction": gflop / peak, "network_gflop_s": net_gflop,
