@@ -119,7 +119,8 @@ def test_the_batcher_waits_for_expected_cells_until_the_deadline_then_not_again(
     batcher.put("a", _frame(psd, 3))  # ... until its next frame
     batcher.put("b", _frame(psd, 4))
     assert batcher.run_once(5.0) == 2 and batcher.expected == {"a", "b"}
-    batcher.vanish("a")  # gone: not waited for, its stack forgotten
+    batcher.put("a", _frame(psd, 4))
+    batcher.vanish("a")  # gone: not waited for, its stack and queued frame forgotten
     batcher.put("b", _frame(psd, 5))
     assert batcher.run_once(5.0) == 1 and batcher.stats.closed_deadline == 1 and "a" not in many.cells
     batcher.put("a", _frame(psd, 9))

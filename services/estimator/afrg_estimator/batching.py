@@ -244,8 +244,10 @@ class FrameBatcher:
             self._cond.notify()
 
     def vanish(self, cell: str) -> None:
-        """The cell is gone (its liveliness token left): do not wait for it, forget its stack."""
+        """The cell is gone (its liveliness token left, or another estimator serves it now): do
+        not wait for it, forget its stack and its frames still queued (they get no estimate)."""
         with self._cond:
+            self._queue = deque(item for item in self._queue if item[0] != cell)
             self._expected.discard(cell)
             self._vanished.add(cell)
             self._cond.notify()
