@@ -180,6 +180,19 @@ def health_name(service: str) -> str:
     return service
 
 
+def start_services(opts: UpOptions, endpoint: str, logs: Path, services) -> list[ManagedProcess]:
+    """Start ``services`` (less :func:`skipped_services`) for every cell of the run: the shared
+    ones once, the others once per cell (named ``NAME-CELL`` when there are several cells)."""
+    skipped = skipped_services(opts)
+    cells = opts.cell_names
+    procs = []
+    for name in [s for s in services if s not in skipped]:
+        for cell in cells[:1] if name in SHARED_SERVICES else cells:
+            label = name if opts.cells == 1 else f"{name}-{cell}"
+            procs.append(ManagedProcess(label, service_argv(name, opts, endpoint, cell), log_dir=logs))
+    return procs
+
+
 def run(opts: UpOptions) -> dict:
     """Run the stack and one job per cell; return the summary (also written to ``opts.out``)."""
     opts = with_scenario_ft(opts)
@@ -194,11 +207,7 @@ def run(opts: UpOptions) -> dict:
         procs.append(start_router(endpoint, cells[0], logs))
         session = open_session(ZenohSettings(connect=[endpoint]))
         skipped = skipped_services(opts)
-        started = [s for s in SERVICES if s not in opts.external and s not in skipped]
-        for name in started:
-            for cell in cells[:1] if name in SHARED_SERVICES else cells:
-                label = name if opts.cells == 1 else f"{name}-{cell}"
-                procs.append(ManagedProcess(label, service_argv(name, opts, endpoint, cell), log_dir=logs))
+        procs += start_services(opts, endpoint, logs, [s for s in SERVICES if s not in opts.external])
         for cell in cells:  # the shared services hold a token on every cell they serve
             wanted = {health_name(s) for s in SERVICES if s not in skipped and (s != "telemetry" or cell == cells[0])}
             alive = wait_for_services(session, CellKeys(cell), wanted, procs, 180.0)
