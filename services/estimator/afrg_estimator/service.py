@@ -19,6 +19,10 @@ token for every cell it serves, named ones from the start and the cells a glob m
 their first frame or their audio service's token, and answers their ``.../stats``. A cell
 whose audio token goes away is no longer waited for and its stack is dropped; a glob-found
 cell's token is withdrawn with it.
+
+Scale-out: processes with the same ``estimator.group`` split the cells between them, each
+serving those that rendezvous hashing over the group's live members (their liveliness tokens)
+gives it; when a member goes, the others take its cells over (docs/estimator.md, "Scale-out").
 """
 
 from __future__ import annotations
@@ -199,6 +203,8 @@ def main(config: EstimatorConfig) -> int:
             if sample.kind == zenoh.SampleKind.DELETE:
                 batcher.vanish(cell)
                 seen.discard(cell)
+            else:
+                seen.add(cell)
             events.put((sample.kind == zenoh.SampleKind.PUT, cell))
 
         if me is not None:
