@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .messages import (ArmWrench, AudioChunk, ForceEstimate, FreeSpeed, JobRequest, JobStatus, JointCommand, Message,
+from .messages import (ArmWrench, AudioChunk, DiscState, ForceEstimate, FreeSpeed, JobRequest, JobStatus, JointCommand, Message,
                        ProcessTruth, PsdFrame, RobotState, Wrench)
 
 
@@ -23,6 +23,8 @@ def example_messages(seed: int = 0) -> list[Message]:
         ForceEstimate(seq=3, t=t, tick=1234, force_n=3.02, estimator="psdregnet", valid=True, frame_seq=2,
                       confidence=0.93, confidence_reason=""),
         FreeSpeed(seq=3, t=t, hz=577.7, uncertainty_hz=0.05, windows=5, applied=True),
+        DiscState(seq=3, t=t, tick=1234, life_used=0.42, sharpness=0.6, mu_predicted=0.47, mu_new=0.59,
+                  friction_work_j=2100.0, replace=False, material="sus304", spectral_windows=12),
         Wrench(seq=4, t=t, tick=1234, force_n=np.array([0.1, -0.2, 3.0]), torque_nm=np.array([0.01, 0.0, -0.02]),
                normal_force_n=3.0),
         ArmWrench(seq=4, t=t, tick=1234, force_n=np.array([0.8, -1.9, 4.1]), torque_nm=np.array([0.3, -0.1, 0.2]),

@@ -210,6 +210,28 @@ class FreeSpeed(Message):
 
 
 @dataclass(frozen=True, kw_only=True)
+class DiscState(Message):
+    """The cutting disc's state as the disc-life tracker sees it from the audio alone (audio
+    service, docs/audio.md "Disc life"): the friction work done since the last ``afrg disc
+    replaced``, the predicted sharpness and friction coefficient, and the share of the disc's life
+    used (1 = the sharpness the tracker's settings call worn out). ``replace`` rises once
+    ``life_used`` reaches the configured threshold and stays up until the disc is replaced.
+    ``mu_new`` is the model's μ of a new disc (a regulation on force scales by
+    ``mu_new / mu_predicted``); ``tick`` is the control tick of the audio it last saw."""
+
+    KIND: ClassVar[str] = "disc_state"
+    tick: int = i64(0, 2**63 - 1)
+    life_used: float = f64(0.0, 1e3)
+    sharpness: float = f64(0.0, 1.0)
+    mu_predicted: float = f64(0.0, 10.0)
+    mu_new: float = f64(0.0, 10.0)
+    friction_work_j: float = f64(0.0, None)
+    replace: bool = boolean()
+    material: str = text(max_len=64, default="")
+    spectral_windows: int = i64(0, 2**63 - 1, default=0)  # spectral wear-indicator windows used
+
+
+@dataclass(frozen=True, kw_only=True)
 class Wrench(Message):
     """F/T sensor wrench in the sensor (flange, ``tool0``) frame. Use ``normal_force_n`` for the
     force pressing the tool into the work: which flange axis carries it depends on the tool pose

@@ -195,3 +195,46 @@ def test_the_service_measures_the_free_speed_in_the_air_and_encodes_relative_to_
         events.undeclare()
         peer.close()
     assert proc.stop() == 0
+
+
+def test_the_disc_life_tracker_publishes_the_disc_state_and_afrg_disc_replaced_resets_it(endpoint, processes, capsys):
+    """audio.disc_life.enabled: a loaded tone (420 Hz against a 550 Hz free speed) does friction
+    work, published on tool/disc; ``afrg disc replaced`` resets the tracker and is answered."""
+    from afrg_shared.messages import DiscState
+    from afrg_stack.disc import main as disc_main
+
+    proc = processes.start("audio", afrg_argv("audio", "--listen", endpoint, "--cell", CELL, "--source", "sim",
+                                              "--set", "audio.disc_life.enabled=true",
+                                              "--set", "audio.disc_life.free_speed_hz=550.0",
+                                              "--set", "audio.disc_life.publish_period_s=0.0"))
+    peer = Peer(endpoint, CellKeys(CELL).audio_psd, PsdFrame)
+    states: queue.Queue = queue.Queue()
+    sub = peer.session.declare_subscriber(peer.keys.tool_disc,
+                                          lambda s: states.put(DiscState.decode(s.payload.to_bytes())))
+    try:
+        wait_until_serving(peer)
+        n = 80 * HOP
+        phase = 2 * np.pi * 420.0 * np.arange(n) / FS
+        x = (0.3 * np.sin(phase) + 0.05 * np.random.default_rng(1).standard_normal(n)).astype(np.float32)
+        for tick in range(1, 81):
+            peer.raw.put(tone_chunk(tick, x).encode())
+            assert peer.next().tick == tick
+        last = None
+        while last is None or last.tick < 80:
+            last = states.get(timeout=10.0)
+        # 30 % below the free speed: the shipped sus304 model's load torque times the speed, per period
+        assert last.friction_work_j > 0 and last.material == "sus304" and not last.replace
+        assert 0 < last.life_used < 1 and last.mu_predicted < last.mu_new
+        assert disc_main(["status", "--connect", endpoint, "--cell", CELL]) == 0
+        assert f"friction work {last.friction_work_j:.0f} J" in capsys.readouterr().out
+        assert disc_main(["replaced", "--connect", endpoint, "--cell", CELL]) == 0
+        assert "friction work 0 J" in capsys.readouterr().out
+        reset = states.get(timeout=10.0)
+        while reset.friction_work_j > 0:  # states of the ticks before the reset
+            reset = states.get(timeout=10.0)
+        assert reset.life_used == 0.0 and reset.sharpness == 1.0
+        assert query_stats(peer.session, peer.keys, "audio")["disc_life"]["friction_work_j"] == 0.0
+    finally:
+        sub.undeclare()
+        peer.close()
+    assert proc.stop() == 0

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from afrg_shared.config import ConfigError, RuntimeSettings, section, setting
 
+from .disc_life import DiscLifeSettings
 from .encoder import EncoderConfigError, EncoderSettings
 from .free_speed import FreeSpeedSettings, ReferencedEncoder
 from .stream import PsdStream
@@ -33,6 +34,7 @@ class AudioSettings:
                                     help="lost audio up to this long is zero-filled (frames flagged gap); "
                                          "longer holes restart the stream")
     free_speed: FreeSpeedSettings = section(FreeSpeedSettings)
+    disc_life: DiscLifeSettings = section(DiscLifeSettings)
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,10 @@ from __future__ import annotations
 import threading
 from typing import Callable
 
-from afrg_shared.messages import AudioChunk, FreeSpeed, JobStatus
+import numpy as np
+
+from afrg_shared.messages import AudioChunk, DiscState, FreeSpeed, JobStatus
+from afrg_shared.spectrum import peak_frequency
 from afrg_shared.runtime import Service
 
 from .config import AudioServiceConfig
@@ -79,6 +82,7 @@ def encoding_sink(config: AudioServiceConfig, service: Service, mode: str) -> tu
                 encoder.free = event.state not in NOT_FREE_STATES
 
         service.subscribe(service.keys.job_events, JobStatus, on_job_event)
+    disc = disc_life_sink(config, service, encoder, lock) if config.audio.disc_life.enabled else None
 
     def on_block(block: AudioBlock) -> None:
         with lock:
@@ -92,6 +96,8 @@ def encoding_sink(config: AudioServiceConfig, service: Service, mode: str) -> tu
             service.burst_log.warning("audio:block", f"audio block refused: {problem}")
         for msg in messages:
             pub.put(msg)
+        if disc is not None and messages:
+            disc(messages, block)
         if new_ref:
             free_pub.put(FreeSpeed(seq=published[0], t=max(block.t, 0.0), hz=ref.hz,
                                    uncertainty_hz=ref.uncertainty_hz, windows=ref.windows,
@@ -105,6 +111,71 @@ def encoding_sink(config: AudioServiceConfig, service: Service, mode: str) -> tu
 
     service.add_stats("audio", stats)
     return on_block, framer
+
+
+def disc_life_sink(config: AudioServiceConfig, service: Service, encoder, lock: threading.Lock):
+    """The disc-life tracker (:mod:`afrg_audio.disc_life`) on the frames and blocks of the
+    encoding sink: DiscState on tool/disc, ``replaced``/``status`` queries on tool/disc/control.
+
+    It runs here, in the audio service, because it needs the raw audio (the wear indicator lies
+    in the broadband noise above the PSD band, and the frames are min-max normalised, so their
+    level is gone) and the free-speed reference, which this service measures."""
+    from .disc_life import DiscLifeTracker, load_wear_model
+
+    st = config.audio.disc_life
+    wear = load_wear_model(st).material(st.material)
+    tracker = DiscLifeTracker(st, wear, config.audio.sample_rate_hz)
+    fs = config.audio.free_speed
+    pub = service.publisher(service.keys.tool_disc)
+    seq = [0]
+
+    def message(est) -> DiscState:
+        seq[0] += 1
+        return DiscState(seq=seq[0], t=max(est.t_s, 0.0), tick=est.tick, life_used=est.life_used,
+                         sharpness=est.sharpness, mu_predicted=est.mu_predicted, mu_new=est.mu_new,
+                         friction_work_j=est.friction_work_j, replace=est.replace, material=est.material,
+                         spectral_windows=est.spectral_windows)
+
+    def free_hz() -> float | None:
+        if fs.measure and fs.correct:
+            return fs.nominal_hz  # the frames' peaks are in the training tool's terms
+        ref = getattr(encoder, "reference", None)
+        return ref.hz if ref is not None else None
+
+    def on_frames(messages, block) -> None:
+        out = []
+        with lock:
+            for i, msg in enumerate(messages):
+                peak = peak_frequency(msg.psd, msg.f_start_hz, msg.df_hz) if not msg.gap else None
+                samples = block.samples if i == len(messages) - 1 else np.zeros(0)
+                est = tracker.step(msg.tick, msg.t, peak, samples, free_hz())
+                if est is not None:
+                    out.append(message(est))
+        for m in out:
+            pub.put(m)
+
+    def on_control(query) -> None:
+        what = bytes(query.payload.to_bytes()).decode("utf-8", "replace").strip() if query.payload else "status"
+        with lock:
+            if what == "replaced":
+                tracker.reset()
+                service.log.info("disc replaced: disc-life tracker reset")
+            last = tracker.last
+            est = tracker.estimate(last.tick if last else 0, last.t_s if last else 0.0)
+            tracker.last = est
+        if what not in ("replaced", "status"):
+            query.reply_err(f"unknown disc command {what!r} (replaced | status)".encode())
+            return
+        msg = message(est)
+        query.reply(service.keys.tool_disc_control, msg.encode())
+        if what == "replaced":
+            pub.put(msg)
+
+    service.queryable(service.keys.tool_disc_control, on_control)
+    service.add_stats("disc_life", lambda: {"life_used": tracker.last.life_used if tracker.last else 0.0,
+                                            "friction_work_j": tracker.work_j, "spectral_windows": tracker.windows,
+                                            "replace": tracker.replace})
+    return on_frames
 
 
 def free_speed_stats(encoder: ReferencedEncoder) -> dict:
