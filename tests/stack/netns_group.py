@@ -1,0 +1,67 @@
+"""Two estimator "hosts" for one cell: :class:`~netns_cell.NetnsCell` plus a third namespace.
+
+The second estimator namespace hangs off the cell's namespace by its own veth pair
+(``10.250.0.5/30`` on the cell side, ``10.250.0.6/30`` on the estimator side); the cell's
+namespace forwards between the two links, so each estimator host reaches the router and the
+other host. Both estimators run in one ``estimator.group``: the cell is served by the one
+rendezvous hashing picks among the live members, and by the other once that one is gone.
+"""
+
+from __future__ import annotations
+
+from netns_cell import ESTIMATOR_IP, NetnsCell, _ip
+
+from afrg_shared.procs import afrg_argv
+
+CELL_IP2 = "10.250.0.5"
+ESTIMATOR2_IP = "10.250.0.6"
+GROUP = "netns"
+
+
+class NetnsEstimatorGroup(NetnsCell):
+    """The cell in one namespace, estimator members ``e1`` and ``e2`` in one namespace each."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.est2_ns = self.est_ns + "2"
+        self.cell_if2, self.est_if2 = self.cell_if + "b", self.est_if + "b"
+        self.hosts = {"e1": (self.est_ns, ESTIMATOR_IP), "e2": (self.est2_ns, ESTIMATOR2_IP)}
+
+    def create_network(self) -> None:
+        super().create_network()
+        result = _ip("netns", "add", self.est2_ns, check=False)
+        if result.returncode != 0:
+            raise RuntimeError(f"ip netns add {self.est2_ns} failed: {result.stderr.strip()}")
+        self._created.append(self.est2_ns)
+        _ip("link", "add", self.cell_if2, "type", "veth", "peer", "name", self.est_if2)
+        _ip("link", "set", self.cell_if2, "netns", self.cell_ns)
+        _ip("link", "set", self.est_if2, "netns", self.est2_ns)
+        for ns, dev, addr in ((self.cell_ns, self.cell_if2, CELL_IP2), (self.est2_ns, self.est_if2, ESTIMATOR2_IP)):
+            _ip("-n", ns, "addr", "add", f"{addr}/30", "dev", dev)
+            _ip("-n", ns, "link", "set", "lo", "up")
+            _ip("-n", ns, "link", "set", dev, "up")
+        _ip("netns", "exec", self.cell_ns, "sysctl", "-q", "-w", "net.ipv4.ip_forward=1")
+        _ip("-n", self.est_ns, "route", "add", "10.250.0.4/30", "via", "10.250.0.1")
+        _ip("-n", self.est2_ns, "route", "add", "10.250.0.0/30", "via", CELL_IP2)
+
+    def member_argv(self, member: str) -> list[str]:
+        return afrg_argv("estimator", *self._common(self.hosts[member][1]), "--kind", "psdregnet",
+                         "--model", str(self.model_path), "--cell", f"home-{member}", "--cells", self.cell,
+                         "--set", f'estimator.group="{GROUP}"', "--set", f'estimator.member="{member}"')
+
+    def estimator_argv(self) -> list[str]:
+        return self.member_argv("e1")  # what NetnsCell.start runs in est_ns
+
+    def start(self) -> None:
+        super().start()
+        self.procs["e1"] = self.procs.pop("estimator")
+        self._start("e2", self.est2_ns, self.member_argv("e2"))
+
+    def kill(self, member: str) -> int:
+        """SIGKILL one member by its PID; returns that PID."""
+        proc = self.procs.pop(member)
+        pid = proc.pid
+        proc.kill()
+        proc.stop()
+        self.retired.append(proc)
+        return pid
