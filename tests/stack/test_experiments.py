@@ -110,3 +110,18 @@ def test_cli_refuses_bad_settings_naming_the_field(tmp_path, stack_model, capsys
     assert code == 2
     assert "wear.trial_s" in capsys.readouterr().err
     assert not (tmp_path / "metrics.json").exists()
+
+
+def test_regulate_force_holds_the_true_force_as_the_disc_wears(tmp_path, stack_model):
+    """Issue 17 item 5: with the disc-life tracker's μ (work alone: the deterministic SUS304
+    cell's sound does not change with wear) the acoustic loop holds the true force instead of the
+    tool's load. README/docs/controller.md: drift ratio measured on the full protocol; held here on
+    three 15 s trials at <= 0.3 (the target) with the removal drift above 0.4 N."""
+    cfg = load_config(ExperimentConfig, overrides=["wear.trials=3", "wear.trial_s=15.0", "wear.repetitions=1",
+                                                   'wear.methods=["acoustic", "regulate_force"]'], env={})
+    m = run_experiment("wear", tmp_path, cfg, seed=5, model=str(stack_model), in_process=True, progress=False,
+                       command="afrg experiment wear (regulate)")
+    assert m["afrg_all_trials_complete"] and m["regulate_force_all_trials_complete"]
+    assert m["afrg_true_force_drift_n"] > 0.4  # regulate = removal: the true force rises as μ falls
+    assert m["regulate_force_drift_ratio"] <= 0.3, (m["regulate_force_true_force_drift_n"], m["afrg_true_force_drift_n"])
+    assert "regulate = force" in (tmp_path / "report.md").read_text()

@@ -35,6 +35,14 @@ class ControllerSettings:
     target_force_n: float = setting(3.0, lo=0.1, hi=7.0, help="target of a job that asks for 0 N (no target given)")
     contact_threshold_n: float = setting(0.5, lo=0.05, hi=5.0,
                                          help="feedback above this switches approach -> force control")
+    # --- what the force loop holds under disc wear (docs/controller.md, "Regulation mode")
+    regulate: str = setting("removal", choices=("removal", "force"),
+                            help="removal: hold the acoustic estimate (the tool's load, so the removal rate); "
+                                 "force: scale the acoustic/baseline feedback by mu_new / mu_predicted of the "
+                                 "disc-life tracker (tool/disc) so the true normal force is held as the disc wears")
+    regulate_max_scale: float = setting(1.6, lo=1.0, hi=3.0,
+                                        help="regulate = force: the compensation mu_new / mu_predicted is "
+                                             "clipped to [1 / this, this] (a wrong wear model cannot push hard)")
     # --- safety (cannot be changed by a job request)
     force_limit_n: float = setting(7.0, lo=0.5, hi=50.0, help="hard normal-force limit -> retract")
     force_trip_margin_n: float = setting(0.3, lo=0.0, hi=5.0,

@@ -130,7 +130,7 @@ class Controller:
         self._q_lo = (self.kin.lower_limit_rad + margin).tolist()
         self._q_hi = (self.kin.upper_limit_rad - margin).tolist()
         self.counters = {"rejected_robot_state": 0, "rejected_feedback": 0, "rejected_measured": 0,
-                         "rejected_arm": 0, "rejected_psd": 0, "safety_retracts": 0, "steps": 0}
+                         "rejected_arm": 0, "rejected_psd": 0, "rejected_disc": 0, "safety_retracts": 0, "steps": 0}
         self._q = None
         self._dq = None
         self._robot_t = -math.inf
@@ -150,6 +150,10 @@ class Controller:
         self._tool = _ToolSample()
         #: the tool's measured free speed (Hz) for the stall check; None: tool_free_speed_hz
         self.free_speed_hz: float | None = None
+        #: the disc-life tracker's latest state (update_disc): feedback scale under regulate = force
+        self.disc_force_scale = 1.0
+        self.disc_replace = False
+        self.disc_life_used = 0.0
         self._events: list[JobStatus] = []
         self._results: OrderedDict[str, JobStatus] = OrderedDict()
         self._seq = 0
@@ -256,6 +260,26 @@ class Controller:
         it (``applied``) their peaks are in the nominal tool's terms, so the nominal one counts."""
         self.free_speed_hz = None if applied or not (math.isfinite(hz) and hz > 0) else float(hz)
 
+    def update_disc(self, t_s: float, mu_predicted: float, mu_new: float, replace: bool = False,
+                    life_used: float = 0.0) -> None:
+        """The disc-life tracker's state (``DiscState`` on tool/disc). Under ``regulate = "force"``
+        acoustic/baseline feedback is scaled by ``mu_new / mu_predicted`` (clipped to
+        ``regulate_max_scale``): the estimate reads the tool's load ``mu F_n``, so a duller disc
+        reads low. The replace flag's rise is announced once as a job event ("replace disc")."""
+        if not (math.isfinite(mu_predicted) and math.isfinite(mu_new) and mu_predicted > 0 and mu_new > 0):
+            self.counters["rejected_disc"] += 1
+            return
+        m = self.settings.regulate_max_scale
+        self.disc_force_scale = min(m, max(1.0 / m, mu_new / mu_predicted))
+        self.disc_life_used = float(life_used)
+        if replace and not self.disc_replace:
+            job_id = self.job.job_id if self.job is not None else ""
+            state = PHASE_STATE[self.phase] if self.job is not None else "idle"
+            self._events.append(self._status(job_id, state, t_s, reason=f"replace disc: life used {life_used:.2f}",
+                                             metrics={"disc_life_used": float(life_used), "disc_replace": 1.0,
+                                                      "disc_mu_predicted": float(mu_predicted)}))
+        self.disc_replace = bool(replace)
+
     # ================================================================ job API
 
     def start_job(self, request: JobRequest, t_s: float) -> JobStatus:
@@ -345,6 +369,8 @@ class Controller:
         self._feedback_new = False
         feedback_stale = t_s - self._feedback.t_s > self._stale_after_s
         feedback = self._feedback.value if feedback_fresh else None
+        if feedback is not None and s.regulate == "force" and s.feedback != "ft":
+            feedback *= self.disc_force_scale
         measured = self._measured.value if t_s - self._measured.t_s <= self._stale_after_s else None
         if measured is not None:
             measured -= self.ft_bias_n

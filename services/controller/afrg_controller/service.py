@@ -29,7 +29,7 @@ from typing import Callable
 import numpy as np
 
 from afrg_shared.codec import fit_text
-from afrg_shared.messages import (ArmWrench, ForceEstimate, FreeSpeed, JobRequest, JobStatus, JointCommand, PsdFrame,
+from afrg_shared.messages import (ArmWrench, DiscState, ForceEstimate, FreeSpeed, JobRequest, JobStatus, JointCommand, PsdFrame,
                                   RobotState, Wrench)
 from afrg_shared.runtime import Service, configure_logging
 
@@ -73,6 +73,7 @@ class ControllerNode:
         service.subscribe(service.keys.force_arm, ArmWrench, self._on_arm_wrench)
         service.subscribe(service.keys.audio_psd, PsdFrame, self._on_psd)
         service.subscribe(service.keys.tool_free_speed, FreeSpeed, self._on_free_speed)
+        service.subscribe(service.keys.tool_disc, DiscState, self._on_disc)  # regulate = force, replace event
         if self.estimator_name is not None:
             service.subscribe(service.keys.force_estimate, ForceEstimate, self._on_estimate)
         service.serve(service.keys.job_control, JobRequest, self._on_job_request, refusal=self._refusal)
@@ -132,6 +133,10 @@ class ControllerNode:
     def _on_free_speed(self, msg: FreeSpeed) -> None:
         with self.lock:
             self.core.update_free_speed(msg.hz, msg.applied)
+
+    def _on_disc(self, msg: DiscState) -> None:
+        with self.lock:
+            self.core.update_disc(self._stamp(msg.tick), msg.mu_predicted, msg.mu_new, msg.replace, msg.life_used)
 
     def _on_estimate(self, msg: ForceEstimate) -> None:
         if msg.estimator != self.estimator_name:

@@ -57,6 +57,7 @@ class CellRunSpec:
     estimators: tuple[str, ...] = ()  # estimator kinds recorded ("psdregnet", "baseline")
     control_rate_hz: float = 100.0
     audio_overrides: tuple[str, ...] = ()  # ``audio.x=value`` settings of the audio service
+    controller_overrides: tuple[str, ...] = ()  # ``controller.x=value`` settings of the controller
 
     def __post_init__(self) -> None:
         needed = {"acoustic": "psdregnet", "baseline": "baseline"}.get(self.feedback)
@@ -133,7 +134,7 @@ def _in_process_parts(spec: CellRunSpec):
 
     from afrg_audio.config import AudioServiceConfig
     from afrg_audio.stream import PsdFramer
-    from afrg_controller.config import ControllerSettings
+    from afrg_controller.config import ControllerConfig
     from afrg_controller.controller import Controller
     from afrg_estimator.core import make_estimator
     from afrg_estimator.modelfile import load_model
@@ -151,8 +152,15 @@ def _in_process_parts(spec: CellRunSpec):
     if spec.estimators:
         bundle = load_model(Path(spec.model_path))
         estimators = {kind: make_estimator(kind, bundle) for kind in spec.estimators}
-    settings = dataclasses.replace(ControllerSettings(), feedback=spec.feedback)
-    return cell, framer, estimators, Controller(settings, rate)
+    settings = load_config(ControllerConfig, overrides=[*spec.controller_overrides,
+                                                        f'controller.feedback="{spec.feedback}"'], env={}).controller
+    disc = None
+    if audio_cfg.audio.disc_life.enabled:  # the audio service's disc-life tracker (service.disc_life_sink)
+        from afrg_audio.disc_life import DiscLifeTracker, load_wear_model
+
+        st = audio_cfg.audio.disc_life
+        disc = DiscLifeTracker(st, load_wear_model(st).material(st.material), audio_cfg.audio.sample_rate_hz)
+    return cell, framer, estimators, Controller(settings, rate), disc
 
 
 def run_in_process(spec: CellRunSpec, *, start_ticks: Sequence[int] | None = None,
@@ -170,7 +178,7 @@ def run_in_process(spec: CellRunSpec, *, start_ticks: Sequence[int] | None = Non
 
     check_ft_feedback(spec)
     wall0 = time.perf_counter()
-    cell, framer, estimators, controller = _in_process_parts(spec)
+    cell, framer, estimators, controller, disc = _in_process_parts(spec)
     rate = spec.control_rate_hz
     est: dict[str, dict[int, float]] = {k: {} for k in estimators}
     extra: dict[str, dict[int, float]] = {"mu": {}, "sharpness": {}, "tool_speed": {}}
@@ -185,6 +193,8 @@ def run_in_process(spec: CellRunSpec, *, start_ticks: Sequence[int] | None = Non
             framer.stream.encoder.free = (controller.job is None
                                           or PHASE_STATE[controller.phase] not in NOT_FREE_STATES)
         frames = framer.process(block)
+        if disc is not None:
+            _step_disc(disc, controller, frames, chunk.samples, framer, rate)
         values: dict[str, float | None] = {}
         for frame in frames:
             for kind, e in estimators.items():
@@ -240,6 +250,21 @@ def run_in_process(spec: CellRunSpec, *, start_ticks: Sequence[int] | None = Non
         start_ticks=used_ticks, wall_s=time.perf_counter() - wall0)
 
 
+def _step_disc(disc, controller, frames, samples, framer, rate: float) -> None:
+    """The disc-life tracker on a chunk's frames, its state handed to the controller as the
+    controller service takes a DiscState (there it arrives asynchronously: a tick later at most)."""
+    from afrg_shared.spectrum import peak_frequency
+
+    enc = framer.stream.encoder
+    ref = getattr(enc, "reference", None)
+    free_hz = ref.hz if ref is not None else None
+    for i, frame in enumerate(frames):
+        peak = None if frame.gap else peak_frequency(frame.psd, frame.f_start_hz, frame.df_hz)
+        est = disc.step(frame.tick, frame.t, peak, samples if i == len(frames) - 1 else np.zeros(0), free_hz)
+        if est is not None:
+            controller.update_disc(frame.tick / rate, est.mu_predicted, est.mu_new, est.replace, est.life_used)
+
+
 class _ServiceClock:
     """The cell with observations stamped ``tick / rate``, the clock the services use.
 
@@ -261,6 +286,10 @@ class _ServiceClock:
 
     def step(self, dq):
         return self._stamp(self.cell.step(dq))
+
+
+def _sets(overrides: Sequence[str]) -> list[str]:
+    return [arg for o in overrides for arg in ("--set", o)]
 
 
 def _dedupe(statuses: list[JobStatus]) -> list[JobStatus]:
@@ -298,12 +327,12 @@ class LoopbackStack:
         sim = service_argv("robot_sim", opts, self.endpoint) + [
             "--set", "robot_sim.wait_for_services=[" + ",".join(f'"{w}"' for w in waits) + "]",
             "--set", f"time.lockstep_timeout_s={LOCKSTEP_TIMEOUT_S}"]
-        out = [("robot_sim", sim), ("audio", service_argv("audio", opts, self.endpoint))]
+        out = [("robot_sim", sim), ("audio", service_argv("audio", opts, self.endpoint) + _sets(s.audio_overrides))]
         for kind in s.estimators:
             kind_opts = dataclasses.replace(opts, feedback="baseline" if kind == "baseline" else "acoustic")
             out.append((f"estimator_{kind}", service_argv("estimator", kind_opts, self.endpoint)))
         out.append(("controller", service_argv("controller", opts, self.endpoint) + [
-            "--set", f"controller.feedback_wait_s={FEEDBACK_WAIT_S}"]))
+            "--set", f"controller.feedback_wait_s={FEEDBACK_WAIT_S}"] + _sets(s.controller_overrides)))
         return out
 
     def __enter__(self) -> "LoopbackStack":

@@ -190,9 +190,11 @@ def run_tracker(series: TrialSeries, tracker) -> list:
 
 
 def evaluate_unit(disc_unit: int, settings, wear, *, scenario: str, force_n: float = 4.0, trial_s: float = 25.0,
-                  floor_sharpness: float = 0.25, max_trials: int = 12, seed: int = 0) -> dict:
+                  floor_sharpness: float = 0.25, max_trials: int = 12, seed: int = 0,
+                  stop_at_alert: bool = False) -> dict:
     """One held-out disc unit on a fresh cell: fixed points at ``force_n`` under F/T control until
-    the true sharpness is below ``floor_sharpness``; the tracker runs on the audio alone."""
+    the true sharpness is below ``floor_sharpness`` (or, with ``stop_at_alert``, the job in which
+    the replace flag rose has ended); the tracker runs on the audio alone."""
     import dataclasses
 
     from afrg_audio.disc_life import DiscLifeTracker
@@ -243,7 +245,7 @@ def evaluate_unit(disc_unit: int, settings, wear, *, scenario: str, force_n: flo
             if alert is None and tracker.replace:
                 alert = {"t_s": obs.t, "true_sharpness": tr["sharpness"], "work_j": tracker.work_j,
                          "trial": k}
-        if sharp_log and sharp_log[-1] < floor_sharpness:
+        if sharp_log and sharp_log[-1] < floor_sharpness or (stop_at_alert and alert is not None):
             break
     est = tracker.last
     return {"disc_unit": int(disc_unit), "alert": alert, "final_true_sharpness": float(sharp_log[-1]),

@@ -35,6 +35,11 @@ from .cellrun import CellRunSpec, RunRecord, run_in_process, run_on_stack
 from .recorder import PassWindow, metrics_settle_s, pass_windows
 
 EXPERIMENTS = ("force-estimation", "force-control", "wear")
+#: the wear experiment's methods: the feedback each uses
+WEAR_METHODS = ("ft", "acoustic", "baseline", "regulate_force")
+WEAR_LABELS = {"ft": "F/T feedback", "acoustic": "AFRG (acoustic, regulate = removal)", "baseline": "baseline",
+               "regulate_force": "AFRG, regulate = force (disc-life μ)"}
+WEAR_FEEDBACK = {"ft": "ft", "acoustic": "acoustic", "baseline": "baseline", "regulate_force": "acoustic"}
 
 #: the paper's figures (Zhang et al., ICRA 2026, "Experimental Results"), for the report only
 PAPER = {
@@ -70,8 +75,13 @@ class WearSettings:
     trials: int = setting(5, lo=2, hi=20, help="fixed-point trials per disc (paper 5)")
     trial_s: float = setting(30.0, lo=0.5, hi=600.0, help="trial length (paper 30 s)")
     repetitions: int = setting(3, lo=1, hi=20, help="new discs per method (paper 3)")
-    methods: tuple[str, ...] = setting(("ft", "acoustic"), choices=("ft", "acoustic", "baseline"))
+    methods: tuple[str, ...] = setting(("ft", "acoustic", "regulate_force"), choices=WEAR_METHODS,
+                                       help="ft, acoustic (AFRG, controller.regulate = removal), regulate_force "
+                                            "(AFRG with the disc-life tracker and controller.regulate = force)")
     scenario: str = setting("sus304_new_disc.toml")
+    disc_model: str = setting("disc_wear_deterministic.json",
+                              help="regulate_force: the disc-life wear model (a path, or a file of "
+                                   "afrg_audio/models); the default is fitted on the deterministic SUS304 cell")
 
 
 @dataclass(frozen=True)
@@ -159,20 +169,51 @@ def plan_force_control(cfg: ExperimentConfig, seed: int, model: str) -> list[Cel
     return specs
 
 
+def disc_model_path(name: str) -> str:
+    """A disc-life wear model: a path, or the name of one of afrg_audio's shipped models."""
+    p = Path(name)
+    if p.is_file():
+        return str(p)
+    from afrg_audio.disc_life import default_model_path
+
+    ready = default_model_path().parent / name
+    if ready.is_file():
+        return str(ready)
+    raise ConfigError(f"disc model {name!r} is neither a file nor one of {ready.parent}/*.json")
+
+
 def plan_wear(cfg: ExperimentConfig, seed: int, model: str) -> list[CellRunSpec]:
     s = cfg.wear
     scen = scenario_path(s.scenario)
     lo, hi = edge_range_m(_geometry(scen), cfg.experiment.point_margin_m)
     pts = spread_points(lo, hi, s.trials)
+    material = _scenario_material(scen)
     specs = []
     for method in s.methods:
+        audio, controller = (), ()
+        if method == "regulate_force":
+            audio = ("audio.disc_life.enabled=true", f'audio.disc_life.model="{disc_model_path(s.disc_model)}"',
+                     f'audio.disc_life.material="{material}"')
+            controller = ('controller.regulate="force"',)
         for rep in range(s.repetitions):
             job = _request(f"wear-{method}-{rep}", job="trials", target_force_n=s.target_n, points_m=pts,
                            duration_s=s.trial_s, repetitions=1)
             # repetition r of every method uses seed + r: F/T and AFRG meet the same cells
-            specs.append(CellRunSpec(f"wear-{method}-rep{rep}", scen, seed + rep, method, (job,), model,
-                                     control_rate_hz=cfg.experiment.control_rate_hz))
+            specs.append(CellRunSpec(f"wear-{method}-rep{rep}", scen, seed + rep, WEAR_FEEDBACK[method], (job,), model,
+                                     control_rate_hz=cfg.experiment.control_rate_hz, audio_overrides=audio,
+                                     controller_overrides=controller))
     return specs
+
+
+def _scenario_material(scenario: str) -> str:
+    from afrg_robot_sim.cell import load_scenario
+
+    return load_scenario(scenario).material
+
+
+def wear_method(spec: CellRunSpec) -> str:
+    """The wear method of a cell run (its name is ``wear-<method>-rep<r>``)."""
+    return spec.name.split("-")[1]
 
 
 #: supplementary steady-state window of the force-control report: from 3 s after contact
@@ -494,7 +535,7 @@ def analyze_wear(records: list[RunRecord], cfg: ExperimentConfig) -> dict:
         # spread is over the trials that ran their full time (all of them, or it is flagged)
         complete = [i for i, w in enumerate(wins) if w.end_s - w.contact_s >= job.duration_s - 0.05]
         full = [depths[i] for i in complete]
-        methods.setdefault(rec.spec.feedback, []).append({
+        methods.setdefault(wear_method(rec.spec), []).append({
             "seed": rec.spec.seed, "job_state": final.state if final else "unknown",
             "job_reason": final.reason if final else "", "depths_mm": depths, "trials_complete": len(complete),
             "spread_mm": float(max(full) - min(full)) if len(full) >= 2 else float("nan"),
@@ -508,19 +549,23 @@ def analyze_wear(records: list[RunRecord], cfg: ExperimentConfig) -> dict:
         out[f"{method}_depths_mean_mm"] = np.mean([r["depths_mm"] for r in reps], axis=0).tolist()
     if "ft" in methods:
         out["ft_depth_spread_mm"] = out["ft_depth_spread_mm"]
-    if "acoustic" in methods:
-        out["afrg_depth_spread_mm"] = out.pop("acoustic_depth_spread_mm")
-        out["afrg_depth_spread_std_mm"] = out.pop("acoustic_depth_spread_std_mm")
-        out["afrg_depths_mean_mm"] = out.pop("acoustic_depths_mean_mm")
-        out["afrg_all_trials_complete"] = out.pop("acoustic_all_trials_complete")
+    for method, key in (("acoustic", "afrg"), ("regulate_force", "regulate_force")):
+        if method not in methods:
+            continue
+        if key != method:
+            for name in ("depth_spread_mm", "depth_spread_std_mm", "depths_mean_mm", "all_trials_complete"):
+                out[f"{key}_{name}"] = out.pop(f"{method}_{name}")
         drift, est_dev = [], []
-        for r in methods["acoustic"]:
+        for r in methods[method]:
             tr = r["trials"]
             if len(tr) >= 2:
                 drift.append(tr[-1]["true_force_mean_n"] - tr[0]["true_force_mean_n"])
                 est_dev.append(max(abs(x["estimate_mean_n"] - cfg.wear.target_n) for x in tr))
-        out["afrg_true_force_drift_n"] = float(np.mean(drift)) if drift else float("nan")
-        out["afrg_estimate_max_deviation_n"] = float(np.mean(est_dev)) if est_dev else float("nan")
+        out[f"{key}_true_force_drift_n"] = float(np.mean(drift)) if drift else float("nan")
+        out[f"{key}_estimate_max_deviation_n"] = float(np.mean(est_dev)) if est_dev else float("nan")
+    if "afrg_true_force_drift_n" in out and "regulate_force_true_force_drift_n" in out:
+        a = out["afrg_true_force_drift_n"]
+        out["regulate_force_drift_ratio"] = abs(out["regulate_force_true_force_drift_n"] / a) if a else float("nan")
     for method, reps in methods.items():  # how far the disc wore: μ at the first contact, at the last retract
         firsts = [r["trials"][0]["mu_start"] for r in reps if r["trials"]]
         lasts = [r["trials"][-1]["mu_end"] for r in reps if r["trials"]]
@@ -542,7 +587,7 @@ def plot_wear(records: list[RunRecord], metrics: dict, out: Path) -> list[str]:
     for k, (method, reps) in enumerate(methods.items()):
         depths = np.array([r["depths_mm"] for r in reps], dtype=float)
         x = np.arange(1, n + 1) + (k - (len(methods) - 1) / 2) * width
-        label = {"ft": "F/T feedback", "acoustic": "AFRG (acoustic)", "baseline": "baseline"}[method]
+        label = WEAR_LABELS[method]
         spread = metrics.get("afrg_depth_spread_mm" if method == "acoustic" else f"{method}_depth_spread_mm")
         ax.bar(x, depths.mean(axis=0), width, yerr=depths.std(axis=0) if len(reps) > 1 else None, capsize=3,
                label=f"{label}: d_max - d_min {spread:.3f} mm (mean of {len(reps)})")
@@ -559,8 +604,8 @@ def plot_wear(records: list[RunRecord], metrics: dict, out: Path) -> list[str]:
     fig, axes = plt.subplots(len(methods), 1, figsize=(11, 3.4 * len(methods)), constrained_layout=True,
                              squeeze=False)
     for ax, method in zip(axes[:, 0], methods):
-        rec = next(r for r in records if r.spec.feedback == method)
-        kind = {"acoustic": "psdregnet", "baseline": "baseline"}.get(method)
+        rec = next(r for r in records if wear_method(r.spec) == method)
+        kind = {"acoustic": "psdregnet", "baseline": "baseline"}.get(rec.spec.feedback)
         ax.plot(rec.t_s, rec.measured_n, lw=0.4, color="tab:blue", alpha=0.6, label="measured (F/T)")
         ax.plot(rec.t_s, rec.fn_true_n, lw=0.8, color="tab:green", label="true $F_n$")
         if kind:
@@ -572,7 +617,7 @@ def plot_wear(records: list[RunRecord], metrics: dict, out: Path) -> list[str]:
         ax2.plot(rec.t_s, rec.mu, color="tab:gray", lw=0.8, ls=":", label="μ (disc)")
         ax2.set_ylabel("μ")
         ax2.set_ylim(0, 0.7)
-        ax.set_title(f"{method} feedback, seed {rec.spec.seed}: true vs estimated force as the disc wears")
+        ax.set_title(f"{WEAR_LABELS[method]}, seed {rec.spec.seed}: true vs estimated force as the disc wears")
         h1, l1 = ax.get_legend_handles_labels()
         h2, l2 = ax2.get_legend_handles_labels()
         ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="lower right")
@@ -692,7 +737,10 @@ def report_wear(m: dict, cfg: ExperimentConfig) -> list[str]:
              f"| true F_n drift under AFRG, trial 1 -> {s.trials} (N) | rises (not quantified) | "
              f"{_fmt(m.get('afrg_true_force_drift_n'))} |",
              f"| AFRG estimate, max deviation of a trial's mean from target (N) | stays at target | "
-             f"{_fmt(m.get('afrg_estimate_max_deviation_n'))} |", "",
+             f"{_fmt(m.get('afrg_estimate_max_deviation_n'))} |",
+             f"| d_max - d_min, AFRG regulate = force (mm) | - | {_fmt(m.get('regulate_force_depth_spread_mm'))} |",
+             f"| true F_n drift, AFRG regulate = force (N) | - | {_fmt(m.get('regulate_force_true_force_drift_n'))} "
+             f"({_fmt(m.get('regulate_force_drift_ratio'), 2)} of regulate = removal's; target <= 0.30) |", "",
              "| method | rep | seed | depths per trial (mm) | spread (mm) | true F_n per trial (N) | μ end of trial | state |",
              "|---|---|---|---|---|---|---|---|"]
     for method, reps in m["methods"].items():
@@ -865,7 +913,9 @@ def results_table(summary: dict[str, dict]) -> list[str]:
         rows += [f"| wear | d_max - d_min F/T (mm) | 0.38 | {_fmt(we.get('ft_depth_spread_mm'))} | {cmd} |",
                  f"| wear | d_max - d_min AFRG (mm) | 0.09 | {_fmt(we.get('afrg_depth_spread_mm'))} | |",
                  f"| wear | ratio | ~4 | {_fmt(we.get('spread_ratio'), 1)} | |",
-                 f"| wear | true F_n drift under AFRG (N) | rises | {_fmt(we.get('afrg_true_force_drift_n'))} | |"]
+                 f"| wear | true F_n drift under AFRG (N) | rises | {_fmt(we.get('afrg_true_force_drift_n'))} | |",
+                 f"| wear | true F_n drift, AFRG regulate = force (N) | - | "
+                 f"{_fmt(we.get('regulate_force_true_force_drift_n'))} | |"]
     return rows
 
 
