@@ -31,8 +31,8 @@ def test_the_replace_alert_fires_before_a_held_out_sus304_disc_is_worn_to_sharpn
 
 
 def test_an_aluminium_collection_does_not_wear_the_disc_out(tmp_path):
-    """README: no alert over the 1400 s aluminium collection (life used 0.0xx there). Here a
-    200 s collection of the realistic AA6061 cell in a row on one tracker: life used grows
+    """README: no flag on aluminium (docs/audio.md: life used 0.120 over the 1400 s collection;
+    0.017 measured here). Here a 200 s collection of the realistic AA6061 cell in a row on one tracker: life used grows
     linearly with the friction work (the aluminium indicator is off), so 1400 s stays below the
     0.7 threshold if 200 s stays below 0.1; held at 0.05."""
     out = tmp_path / "al"

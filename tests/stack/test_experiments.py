@@ -115,8 +115,9 @@ def test_cli_refuses_bad_settings_naming_the_field(tmp_path, stack_model, capsys
 def test_regulate_force_holds_the_true_force_as_the_disc_wears(tmp_path, stack_model):
     """Issue 17 item 5: with the disc-life tracker's μ (work alone: the deterministic SUS304
     cell's sound does not change with wear) the acoustic loop holds the true force instead of the
-    tool's load. README/docs/controller.md: drift ratio measured on the full protocol; held here on
-    three 15 s trials at <= 0.3 (the target) with the removal drift above 0.4 N."""
+    tool's load. README: on these three 15 s trials the drift is +0.581 N (removal) against
+    +0.065 N (force), ratio 0.112; held at <= 0.3 (the target), the removal drift above 0.4 N.
+    docs/controller.md has the full five-trial protocol (ratio 0.089)."""
     cfg = load_config(ExperimentConfig, overrides=["wear.trials=3", "wear.trial_s=15.0", "wear.repetitions=1",
                                                    'wear.methods=["acoustic", "regulate_force"]'], env={})
     m = run_experiment("wear", tmp_path, cfg, seed=5, model=str(stack_model), in_process=True, progress=False,
