@@ -410,6 +410,9 @@ def run_campaign(services: Sequence[str], n_per_key: int, out_dir: Path, *, seed
                 if "*" in key or "$" in key:
                     progress(f"{name}: {key} is a key expression, not a key: skipped")
                     continue
+                if not what.get("kind"):  # Service.queryable: raw queries, no message to corrupt
+                    progress(f"{name}: {key} answers raw queries (no message kind): skipped")
+                    continue
                 sent_first = [p for _, p in (corpus or {}).get(key.split("/", 2)[2], [])][:n_per_key]
                 source = iter(MalformedPayloads(what["kind"], seed, large_every))
                 payloads = _chain(sent_first, source)

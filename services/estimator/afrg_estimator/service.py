@@ -226,7 +226,8 @@ def main(config: EstimatorConfig) -> int:
             svc.subscribe_any(cells_key(pattern, svc.keys.audio_psd), on_message)
             declared.append(svc.session.liveliness().declare_subscriber(
                 cells_key(pattern, svc.keys.health("audio")), on_audio_health, history=True))
-            svc.queryable(cells_key(pattern, svc.keys.stats(svc.name)), presence.on_stats_query)
+            if cells_key(pattern, svc.keys.stats(svc.name)) != svc.keys.stats(svc.name):  # its own: Service's
+                svc.queryable(cells_key(pattern, svc.keys.stats(svc.name)), presence.on_stats_query)
         svc.add_stats("estimator", lambda: estimators.name)
         svc.add_stats("valid_estimates", lambda: sum(st.valid for st in list(estimators.cells.values())))
         svc.add_stats("cells", presence.cells)
