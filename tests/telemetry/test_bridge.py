@@ -24,7 +24,7 @@ KEYS = CellKeys()
 KEY_OF = {"audio_chunk": KEYS.audio_raw, "psd_frame": KEYS.audio_psd, "force_estimate": KEYS.force_estimate,
           "wrench": KEYS.force_measured, "robot_state": KEYS.robot_state, "joint_command": KEYS.robot_command,
           "process_truth": KEYS.process_truth, "job_status": KEYS.job_events, "job_request": KEYS.root + "/job/log",
-          "free_speed": KEYS.tool_free_speed}
+          "free_speed": KEYS.tool_free_speed, "arm_wrench": KEYS.force_arm, "disc_state": KEYS.tool_disc}
 
 
 def chunks(path):
@@ -76,7 +76,7 @@ def test_recording_holds_every_stream_the_cell_published(recording):
                 fields["tick"] = tick
             session.put(KEY_OF[msg.KIND], dataclasses.replace(msg, **fields).encode())
     session.put(KEYS.force_measured, b"\x00garbage")
-    recorded = 7  # of the 10 kinds: not raw audio, joint commands, job requests
+    recorded = 9  # of the 12 kinds: not raw audio, joint commands, job requests
     assert wait_for(lambda: (query_stats(session, KEYS, "telemetry", 0.5) or {}).get("logged") == ticks * recorded,
                     20.0)
     stats = query_stats(session, KEYS, "telemetry")
@@ -91,6 +91,7 @@ def test_recording_holds_every_stream_the_cell_published(recording):
     assert rows["/cell0/force/true"] == ticks and rows["/cell0/tool/rotation_hz"] == ticks
     assert rows["/cell0/tool/peak_hz"] == ticks and rows["/cell0/tool/free_speed_hz"] == ticks
     assert rows["/cell0/job/phase"] == ticks and rows["/cell0/events"] >= ticks
+    assert rows["/cell0/force/arm"] == ticks and rows["/cell0/process/disc_life_used"] == ticks
     # heavy entities are throttled: the pose to 20 Hz of the run, the spectrogram to 5 Hz, the
     # depth profile to 2 Hz: 0.4 s -> about 8, 2 and 1 frames
     assert 4 <= rows["/cell0/robot/tcp"] <= 12, rows["/cell0/robot/tcp"]

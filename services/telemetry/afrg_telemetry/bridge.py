@@ -5,7 +5,9 @@ Every cell is logged under its own entity path ``/<cell>/`` (what the blueprint 
 - ``force/target``, ``force/estimate``, ``force/measured`` (F/T), ``force/true`` (simulation) —
   normal force, N; ``force/confidence`` — the estimate's confidence in [0, 1], every estimate
 - ``tool/rotation_hz`` (true, simulation), ``tool/peak_hz`` (the PSD's peak: the acoustic
-  estimate of the rotation frequency); ``process/mu``, ``process/sharpness``
+  estimate of the rotation frequency); ``process/mu``, ``process/sharpness`` (truth, simulation);
+  ``force/arm`` — the arm's own coarse TCP force estimate, N; ``process/disc_life_used``,
+  ``process/mu_predicted``, ``process/sharpness_predicted`` — the disc-life tracker's acoustic state, beside the truth
 - ``psd/spectrogram`` — the last :attr:`TelemetryLogger.window_s` seconds of PSD frames as a
   colour-mapped image (time left to right, frequency bottom to top), with ``psd/peak`` and
   ``psd/rotation`` overlaid and ``psd/axis`` labels in Hz and s
@@ -35,8 +37,8 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from afrg_shared.cell import CellGeometry
-from afrg_shared.messages import (AudioChunk, ForceEstimate, FreeSpeed, JobStatus, JointCommand, Message, ProcessTruth,
-                                  PsdFrame, RobotState, Wrench)
+from afrg_shared.messages import (ArmWrench, AudioChunk, DiscState, ForceEstimate, FreeSpeed, JobStatus, JointCommand,
+                                  Message, ProcessTruth, PsdFrame, RobotState, Wrench)
 
 
 #: The URDF's root link, and the world frame of the cell (afrg_shared.cell).
@@ -349,6 +351,12 @@ class TelemetryLogger:
                 self._log("audio/rms", rr.Scalars(rms))
         elif isinstance(msg, FreeSpeed):
             self._log("tool/free_speed_hz", rr.Scalars(msg.hz))
+        elif isinstance(msg, ArmWrench):
+            self._log("force/arm", rr.Scalars(msg.normal_force_n))
+        elif isinstance(msg, DiscState):
+            self._log("process/disc_life_used", rr.Scalars(msg.life_used))
+            self._log("process/mu_predicted", rr.Scalars(msg.mu_predicted))
+            self._log("process/sharpness_predicted", rr.Scalars(msg.sharpness))
         elif isinstance(msg, JointCommand):
             pass  # the robot pose shows its effect
         self.logged += 1

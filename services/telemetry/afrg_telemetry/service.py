@@ -50,7 +50,7 @@ class TelemetryConfig(RuntimeSettings):
 def telemetry_keys(keys) -> list[str]:
     """The streams the bridge records."""
     return [keys.audio_psd, keys.force_estimate, keys.force_measured, keys.robot_state, keys.process_truth,
-            keys.job_events, keys.tool_free_speed]
+            keys.job_events, keys.tool_free_speed, keys.force_arm, keys.tool_disc]
 
 
 def cell_keys(pattern: str) -> list[str]:
