@@ -18,8 +18,6 @@ from afrg_controller.harness import ClosedLoop
 from afrg_shared.messages import JobRequest
 from afrg_shared.spectrum import peak_frequency, peak_to_floor
 
-pytest.importorskip("afrg_robot_sim.cell")
-
 RATE_HZ = 100.0
 
 

@@ -369,6 +369,7 @@ class Controller:
         self._feedback_new = False
         feedback_stale = t_s - self._feedback.t_s > self._stale_after_s
         feedback = self._feedback.value if feedback_fresh else None
+        unscaled = feedback  # the hard limit also sees it: a scale below 1 must not hide a high reading
         if feedback is not None and s.regulate == "force" and s.feedback != "ft":
             feedback *= self.disc_force_scale
         measured = self._measured.value if t_s - self._measured.t_s <= self._stale_after_s else None
@@ -385,6 +386,7 @@ class Controller:
         # --- safety, in order of severity
         if self.phase != RETRACT or not self.fault:
             peak = max(f for f in (feedback if feedback is not None else -math.inf,
+                                   unscaled if unscaled is not None and s.feedback != "ft" else -math.inf,
                                    measured if measured is not None else -math.inf))
             if peak > s.force_limit_n - s.force_trip_margin_n:
                 self._fault(t_s, f"normal force {peak:.2f} N reached the hard limit {s.force_limit_n:g} N "
