@@ -227,6 +227,14 @@ def test_the_disc_life_tracker_publishes_the_disc_state_and_afrg_disc_replaced_r
         assert 0 < last.life_used < 1 and last.mu_predicted < last.mu_new
         assert disc_main(["status", "--connect", endpoint, "--cell", CELL]) == 0
         assert f"friction work {last.friction_work_j:.0f} J" in capsys.readouterr().out
+        # an unknown command: an error reply, counted invalid once, the tracker untouched
+        replies = list(peer.session.get(peer.keys.tool_disc_control, payload=b"explode", timeout=10.0))
+        assert len(replies) == 1 and replies[0].err is not None
+        assert b"unknown disc command" in replies[0].err.payload.to_bytes()
+        counters = query_stats(peer.session, peer.keys, "audio")["keys"][peer.keys.tool_disc_control]
+        assert counters["invalid"] == 1 and counters["received"] == 2  # status, then this
+        assert disc_main(["status", "--connect", endpoint, "--cell", CELL]) == 0
+        assert f"friction work {last.friction_work_j:.0f} J" in capsys.readouterr().out
         assert disc_main(["replaced", "--connect", endpoint, "--cell", CELL]) == 0
         assert "friction work 0 J" in capsys.readouterr().out
         reset = states.get(timeout=10.0)

@@ -138,3 +138,36 @@ def test_the_batcher_refuses_a_negative_deadline_or_an_empty_batch(random_model_
     many = CellEstimators.from_bundle("baseline", load_model(random_model_file), 0.5)
     with pytest.raises(ValueError):
         FrameBatcher(many, _Recorder(), **bad)
+
+
+def test_a_network_output_that_is_not_a_force_is_an_invalid_estimate(random_model_file):
+    many = CellEstimators.from_bundle("psdregnet", load_model(random_model_file), 0.0)
+    st = many.state("a")
+    st.estimator._forward = lambda x: torch.full((x.shape[0],), float("nan"))  # a broken network
+    outs = [many.estimate([("a", f)])[0] for f in _cell_frames(1, 41)]
+    last = outs[-1].estimate
+    assert not last.valid and "is not a force" in last.confidence_reason and last.force_n == 0.0
+
+
+def test_a_failing_batch_is_reported_and_the_batcher_serves_the_next_one(random_model_file):
+    many = CellEstimators.from_bundle("psdregnet", load_model(random_model_file), 0.5)
+    failures, published = [], []
+
+    def publish(outcome):
+        if outcome.estimate.tick == 2:
+            raise RuntimeError("publisher gone")
+        published.append((outcome.cell, outcome.estimate.tick))
+
+    batcher = FrameBatcher(many, publish, deadline_s=0.0, on_failure=lambda items, exc: failures.append(
+        ([(c, f.tick) for c, f in items], str(exc))))
+    psd = _cell_frames(1, 1)[0].psd
+    original = many.estimate
+    many.estimate = lambda items: (_ for _ in ()).throw(ValueError("torch broke"))  # the whole batch fails
+    batcher.put("a", _frame(psd, 1))
+    assert batcher.run_once(5.0) == 1
+    many.estimate = original
+    for tick in (2, 3):
+        batcher.put("a", _frame(psd, tick))
+        assert batcher.run_once(5.0) == 1
+    assert failures == [([("a", 1)], "torch broke"), ([("a", 2)], "publisher gone")]
+    assert published == [("a", 3)]  # the thread went on

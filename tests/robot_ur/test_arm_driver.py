@@ -403,3 +403,17 @@ def test_an_unreachable_dashboard_server_is_a_clear_error():
         connect_rtde(ArmSettings(host="arm"), modules=_rtde_modules("cb3", dashboard=dashboard))
     with pytest.raises(ArmError, match="neither a CB3"):
         ControllerInfo("1.8.0", "UR5").generation  # noqa: B018
+
+
+@pytest.mark.parametrize("bad", [[1.0, 2.0], ["a"] * 6, [float("nan")] * 6, [[1.0, 2.0], [3.0]]])
+def test_a_malformed_tcp_force_is_counted_and_left_out_without_stopping_the_arm(bad):
+    _, _, control, receive, driver = _rig(publish_tcp_force=True)
+    receive.tcp_force = [0.0, 0.0, 4.0, 0.0, 0.0, 0.0]
+    driver.submit(_cmd([0.01] * 6))
+    step = driver.run_period()
+    assert step.state.tcp_force is not None and step.state.tcp_force[2] == 4.0
+    receive.tcp_force = bad
+    driver.submit(_cmd([0.01] * 6))
+    step = driver.run_period()
+    assert step.state is not None and step.state.tcp_force is None and not step.stopped
+    assert driver.counters.invalid_tcp_force == 1 and control.count("speedStop") == 0

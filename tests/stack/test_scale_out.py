@@ -55,11 +55,20 @@ def test_killing_the_serving_estimator_host_moves_the_cell_and_the_controller_re
     group_cell.kill(serving)
     final = driver.final(timeout_s=120.0)
     _assert_safe_fault(final, f"estimator host {serving} killed")
-    assert wait_for(lambda: f"members {other}" in procs[other].output(), 30.0, 0.1)
+    alone = f"group {GROUP}: members {other}"  # the whole line's end: "members e1" is also in "members e1, e2"
+
+    def stamp(line: str) -> datetime.datetime:
+        return datetime.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f")
+
+    def alone_since_kill() -> list[str]:  # a member may log itself alone at start-up, before the other
+        return [ln for ln in procs[other].output().splitlines()
+                if ln.rstrip().endswith(alone) and stamp(ln) >= killed_at]
+
+    assert wait_for(lambda: alone_since_kill(), 30.0, 0.1)
     # the survivor's log stamps when it saw the member go: by the killed process's links closing,
     # not at the end of Zenoh's 10 s lease (a host gone silent would take that long)
-    line = next(ln for ln in procs[other].output().splitlines() if f"group {GROUP}: members {other}" in ln)
-    moved_s = (datetime.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f") - killed_at).total_seconds()
+    line = alone_since_kill()[0]
+    moved_s = (stamp(line) - killed_at).total_seconds()
     assert moved_s < ZENOH_LEASE_S, line
     print(f"cell moved to {other} {moved_s * 1e3:.0f} ms after the kill")
     assert procs[other].output().count(f"serving cell {group_cell.cell}") == before + 1  # it took the cell over

@@ -172,6 +172,18 @@ def load_power_w(wear: MaterialWear, peak_hz: float, free_hz: float, contact_dro
     return drop, wear.torque_k_nm * drop * 2.0 * math.pi * peak_hz
 
 
+def frames_free_speed_hz(encoder) -> float | None:
+    """The free speed the frames' peaks are to be compared with: with the PSD relative to the
+    free speed (a ``ReferencedEncoder`` that corrects) the peaks are in the nominal tool's terms,
+    so ``nominal_hz``; else the measured reference, or None before one. The audio service and
+    the in-process cell both ask this, so they compute the same speed drop."""
+    settings = getattr(encoder, "settings", None)
+    if settings is not None and getattr(settings, "measure", False) and getattr(settings, "correct", False):
+        return float(settings.nominal_hz)
+    ref = getattr(encoder, "reference", None)
+    return ref.hz if ref is not None else None
+
+
 @dataclass(frozen=True)
 class DiscEstimate:
     """What the tracker publishes (as :class:`afrg_shared.messages.DiscState`)."""

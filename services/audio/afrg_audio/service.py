@@ -120,12 +120,11 @@ def disc_life_sink(config: AudioServiceConfig, service: Service, encoder, lock: 
     It runs here, in the audio service, because it needs the raw audio (the wear indicator lies
     in the broadband noise above the PSD band, and the frames are min-max normalised, so their
     level is gone) and the free-speed reference, which this service measures."""
-    from .disc_life import DiscLifeTracker, load_wear_model
+    from .disc_life import DiscLifeTracker, frames_free_speed_hz, load_wear_model
 
     st = config.audio.disc_life
     wear = load_wear_model(st).material(st.material)
     tracker = DiscLifeTracker(st, wear, config.audio.sample_rate_hz)
-    fs = config.audio.free_speed
     pub = service.publisher(service.keys.tool_disc)
     seq = [0]
 
@@ -136,11 +135,6 @@ def disc_life_sink(config: AudioServiceConfig, service: Service, encoder, lock: 
                          friction_work_j=est.friction_work_j, replace=est.replace, material=est.material,
                          spectral_windows=est.spectral_windows)
 
-    def free_hz() -> float | None:
-        if fs.measure and fs.correct:
-            return fs.nominal_hz  # the frames' peaks are in the training tool's terms
-        ref = getattr(encoder, "reference", None)
-        return ref.hz if ref is not None else None
 
     def on_frames(messages, block) -> None:
         out = []
@@ -148,7 +142,7 @@ def disc_life_sink(config: AudioServiceConfig, service: Service, encoder, lock: 
             for i, msg in enumerate(messages):
                 peak = peak_frequency(msg.psd, msg.f_start_hz, msg.df_hz) if not msg.gap else None
                 samples = block.samples if i == len(messages) - 1 else np.zeros(0)
-                est = tracker.step(msg.tick, msg.t, peak, samples, free_hz())
+                est = tracker.step(msg.tick, msg.t, peak, samples, frames_free_speed_hz(encoder))
                 if est is not None:
                     out.append(message(est))
         for m in out:
@@ -156,6 +150,11 @@ def disc_life_sink(config: AudioServiceConfig, service: Service, encoder, lock: 
 
     def on_control(query) -> None:
         what = bytes(query.payload.to_bytes()).decode("utf-8", "replace").strip() if query.payload else "status"
+        if what not in ("replaced", "status"):  # refused before it touches the tracker, counted once
+            service.count(service.keys.tool_disc_control, "invalid")
+            service.burst_log.warning("disc-control", f"refused disc command {what[:64]!r}")
+            query.reply_err(f"unknown disc command {what[:64]!r} (replaced | status)".encode())
+            return
         with lock:
             if what == "replaced":
                 tracker.reset()
@@ -163,9 +162,6 @@ def disc_life_sink(config: AudioServiceConfig, service: Service, encoder, lock: 
             last = tracker.last
             est = tracker.estimate(last.tick if last else 0, last.t_s if last else 0.0)
             tracker.last = est
-        if what not in ("replaced", "status"):
-            query.reply_err(f"unknown disc command {what!r} (replaced | status)".encode())
-            return
         msg = message(est)
         query.reply(service.keys.tool_disc_control, msg.encode())
         if what == "replaced":

@@ -21,6 +21,7 @@ alone is never waited for: its batch closes on arrival.
 from __future__ import annotations
 
 import hashlib
+import logging
 import math
 import threading
 import time
@@ -217,10 +218,13 @@ class FrameBatcher:
 
     ``publish(outcome)`` runs on the batcher's thread (:meth:`run`), in arrival order per cell.
     ``clock`` is ``time.monotonic`` by default; :meth:`put` may be called from any thread.
+    ``on_failure(items, exc)`` is told of frames whose estimate or publish raised (they are
+    dropped; the thread goes on serving every cell); by default it logs.
     """
 
     def __init__(self, estimators: CellEstimators, publish: Callable[[Outcome], None], *, deadline_s: float,
-                 max_batch: int = 64, clock: Callable[[], float] = time.monotonic) -> None:
+                 max_batch: int = 64, clock: Callable[[], float] = time.monotonic,
+                 on_failure: Callable[[list[tuple[str, PsdFrame]], BaseException], None] | None = None) -> None:
         if deadline_s < 0 or max_batch < 1:
             raise ValueError(f"deadline_s must be >= 0 and max_batch >= 1, got {deadline_s}, {max_batch}")
         self.estimators = estimators
@@ -228,6 +232,7 @@ class FrameBatcher:
         self.deadline_s = float(deadline_s)
         self.max_batch = int(max_batch)
         self.clock = clock
+        self.on_failure = on_failure or self._log_failure
         self.stats = BatchStats()
         self._queue: deque[tuple[str, PsdFrame, float]] = deque()
         self._expected: set[str] = set()
@@ -298,13 +303,29 @@ class FrameBatcher:
         batch = self.take(timeout_s)
         if not batch:
             return 0
-        outcomes = self.estimators.estimate([(c, f) for c, f, _ in batch])
-        for outcome, (_, _, arrived) in zip(outcomes, batch):
-            self.publish(outcome)
+        items = [(c, f) for c, f, _ in batch]
+        try:
+            outcomes = self.estimators.estimate(items)
+        except Exception as exc:  # one bad batch must not stop the thread that serves every cell
+            for cell in {c for c, _ in items}:
+                if (st := self.estimators.cells.get(cell)) is not None:
+                    st.estimator.reset()  # its stack may hold part of this batch
+            self.on_failure(items, exc)
+            outcomes = []
+        for outcome, (cell, frame, arrived) in zip(outcomes, batch):
+            try:
+                self.publish(outcome)
+            except Exception as exc:
+                self.on_failure([(cell, frame)], exc)
             self.stats.latency_s.append(self.clock() - arrived)
         self.stats.batches += 1
         self.stats.frames += len(batch)
         return len(batch)
+
+    @staticmethod
+    def _log_failure(items: list[tuple[str, PsdFrame]], exc: BaseException) -> None:
+        logging.getLogger("afrg.estimator").error("dropped %d frame(s) of %s: %r", len(items),
+                                                  sorted({c for c, _ in items}), exc)
 
     def run(self, stop: threading.Event, poll_s: float = 0.2) -> None:
         """:meth:`run_once` until ``stop`` is set."""

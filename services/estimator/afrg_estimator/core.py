@@ -12,6 +12,7 @@ Every estimate carries a confidence in [0, 1] and, when low, a reason
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Mapping, Protocol
 
@@ -20,6 +21,8 @@ import torch
 
 from .confidence import (DEFAULT_MIN_CONFIDENCE, REASON_BELOW, ConfidenceRule, ConfidenceTracker, rate_frames,
                          rule_from_bundle)
+from afrg_shared.messages import MAX_FORCE_N
+
 from .model import FusedPSDRegNet
 from .modelfile import ModelBundle
 
@@ -47,8 +50,15 @@ class Pending:
     reason: str
 
 
+#: An output beyond this is not a force (a message could not carry it either): invalid.
+OUTPUT_LIMIT_N = MAX_FORCE_N
+
+
 def gated(force_n: float, confidence: float, reason: str, min_confidence: float) -> Estimate:
-    """The estimate of a full stack: invalid when its confidence is below ``min_confidence``."""
+    """The estimate of a full stack: invalid when its confidence is below ``min_confidence``,
+    or when the network's output is not a finite force within ``OUTPUT_LIMIT_N``."""
+    if not (math.isfinite(force_n) and abs(force_n) <= OUTPUT_LIMIT_N):
+        return Estimate(0.0, False, 0.0, f"network output {force_n!r} is not a force")
     return Estimate(force_n, confidence >= min_confidence, confidence, reason)
 
 

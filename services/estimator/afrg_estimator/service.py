@@ -27,6 +27,7 @@ gives it; when a member goes, the others take its cells over (docs/estimator.md,
 
 from __future__ import annotations
 
+import logging
 import os
 import queue
 import socket
@@ -113,6 +114,12 @@ def build_estimators(settings: EstimatorSettings) -> tuple[CellEstimators, str]:
     except RuntimeError:
         pass  # already fixed by earlier parallel work in this process
     bundle = load_model(Path(model_path))
+    if bundle.free_speed is not None:  # the frames carry no mark of their encoding: say what it needs
+        logging.getLogger("afrg.estimator").warning(
+            "%s was trained on frames relative to the tool's free speed (nominal %.2f Hz): the audio service "
+            "must run with audio.free_speed.measure = correct = true and nominal_hz = %.2f (afrg up --free-speed), "
+            "or every estimate is biased", model_path, bundle.free_speed.get("nominal_hz", float("nan")),
+            bundle.free_speed.get("nominal_hz", float("nan")))
     return CellEstimators.from_bundle(settings.kind, bundle, settings.min_confidence,
                                       settings.warmup_runs), str(model_path)
 
@@ -181,8 +188,14 @@ def main(config: EstimatorConfig) -> int:
                 pub = publishers[outcome.cell] = svc.loop_publisher(keys.force_estimate)
             pub.put(outcome.estimate)
 
+        def on_failure(items: list, exc: BaseException) -> None:
+            for cell, _ in items:
+                svc.count(CellKeys(cell).audio_psd, "dropped")
+            svc.burst_log.warning(f"batch:{type(exc).__name__}", f"dropped {len(items)} frame(s): "
+                                  f"estimating or publishing failed: {exc!r}", exc_info=exc)
+
         batcher = FrameBatcher(estimators, publish, deadline_s=config.deadline_s,
-                               max_batch=config.estimator.max_batch)
+                               max_batch=config.estimator.max_batch, on_failure=on_failure)
 
         def on_message(key: str, msg: Message) -> None:
             if not isinstance(msg, PsdFrame):

@@ -463,7 +463,11 @@ class UrArmDriver:
         safety channel: its absence must not stop the arm)."""
         if not self.settings.publish_tcp_force:
             return None
-        force = np.asarray(self.receive.getActualTCPForce(), dtype=float).reshape(-1)
+        raw = self.receive.getActualTCPForce()  # a failing call is the RTDE link's failure: it stops the arm
+        try:
+            force = np.asarray(raw, dtype=float).reshape(-1)
+        except (TypeError, ValueError):  # not numbers
+            force = np.zeros(0)
         if force.shape != (6,) or not np.isfinite(force).all():
             self.counters.invalid_tcp_force += 1
             return None

@@ -253,11 +253,10 @@ def run_in_process(spec: CellRunSpec, *, start_ticks: Sequence[int] | None = Non
 def _step_disc(disc, controller, frames, samples, framer, rate: float) -> None:
     """The disc-life tracker on a chunk's frames, its state handed to the controller as the
     controller service takes a DiscState (there it arrives asynchronously: a tick later at most)."""
+    from afrg_audio.disc_life import frames_free_speed_hz
     from afrg_shared.spectrum import peak_frequency
 
-    enc = framer.stream.encoder
-    ref = getattr(enc, "reference", None)
-    free_hz = ref.hz if ref is not None else None
+    free_hz = frames_free_speed_hz(framer.stream.encoder)  # as the audio service computes it
     for i, frame in enumerate(frames):
         peak = None if frame.gap else peak_frequency(frame.psd, frame.f_start_hz, frame.df_hz)
         est = disc.step(frame.tick, frame.t, peak, samples if i == len(frames) - 1 else np.zeros(0), free_hz)

@@ -39,8 +39,9 @@ class HeldoutSettings:
     workers: int = setting(2, lo=1, hi=64)
     units: str = setting("base", choices=("base", "randomized"),
                          help="base: the base scenario's units; randomized: every trial a fresh tool, disc "
-                              "and mount (never a training unit), supply and profile from the randomized "
-                              "collection's ranges")
+                              "and mount (index >= 1,000,000: never a training unit), mains and profile from "
+                              "the default randomized collection's ranges (dataset.supply_voltage_ratio, "
+                              "dataset.factories)")
 
 
 @dataclass(frozen=True)
