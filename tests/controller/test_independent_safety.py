@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import pytest
 
 from afrg_controller.config import ControllerSettings
 from afrg_controller.controller import Controller
