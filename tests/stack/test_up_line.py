@@ -59,10 +59,14 @@ def test_the_readme_afrg_up_figures_hold_on_the_nominal_cell(stack_model, tmp_pa
     """README, Results: `afrg up` (acoustic, 3 N, 60 mm line) gives SSE 0.010 N, std 0.051 N and
     estimate RMSE 0.098 N against the F/T, 0.010 N against the true force. On the 30 mm line,
     with margins: SSE <= 0.05 N (the paper's figure), std <= 0.07 N (the paper's), RMSE <= 2x (the
-    contact transient weighs twice as much on half the line: 0.128 N here on 2026-12-17)."""
+    contact transient weighs twice as much on half the line: 0.128 N here on 2026-12-17). Rise
+    time (10 % to a held 90 %, afrg_shared.metrics) on the true force: README 0.66 s in lock-step,
+    held within 0.35-1.0 s (the touch-down spike no longer decides it)."""
     s = _up(tmp_path, stack_model, "nominal", supply_voltage_ratio=1.0)
     print(json.dumps({k: round(s[k], 3) for k in ("steady_state_error_n", "force_std_n", "estimate_rmse_n",
-                                                   "true_steady_state_error_n", "true_force_std_n")}))
+                                                   "true_steady_state_error_n", "true_force_std_n",
+                                                   "rise_time_s", "true_rise_time_s")}))
+    assert 0.35 <= s["true_rise_time_s"] <= 1.0
     assert s["job_state"] == "done"
     assert s["steady_state_error_n"] <= 0.05 and s["true_steady_state_error_n"] <= 0.05
     assert s["force_std_n"] <= 0.07
