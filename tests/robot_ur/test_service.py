@@ -135,6 +135,32 @@ def test_the_rtde_backend_needs_no_sensor_address_without_netft():
                                                 "robot_ur.netft.enabled=false"], env={})
     cfg.robot_ur.check_backend()  # no netft.host asked for
 
+class FakeEstimates:
+    """In place of the estimator: a ForceEstimate of the fake's contact force (at most ``cap_n``)
+    every 10 ms, from a thread, until :meth:`close`."""
+
+    def __init__(self, session, robot, cap_n: float = float("inf")) -> None:
+        self._publisher = session.declare_publisher(KEYS.force_estimate)
+        self._stop = threading.Event()
+        self._robot, self._cap_n = robot, cap_n
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        seq = 0
+        while not self._stop.wait(0.01):
+            seq += 1
+            self._robot.fake.world.sensor_wrench(time.monotonic())  # updates the spring force, world.fn
+            force = min(float(self._robot.fake.world.fn), self._cap_n)
+            self._publisher.put(ForceEstimate(seq=seq, t=time.monotonic(), tick=max(self._robot.stats()["ticks"], 0),
+                                              force_n=force, estimator="psdregnet", valid=True).encode())
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self._publisher.undeclare()
+
+
 
 def test_without_netft_an_acoustic_job_runs_to_done_and_no_wrench_is_published(endpoint, processes):
     # robot_ur on its fakes with no F/T sensor configured, the real controller (its own process,
@@ -147,20 +173,7 @@ def test_without_netft_an_acoustic_job_runs_to_done_and_no_wrench_is_published(e
     events = JobEvents(session, KEYS)
     wrenches: list[Wrench] = []
     sub = session.declare_subscriber(KEYS.force_measured, lambda s: wrenches.append(Wrench.decode(s.payload.to_bytes())))
-    estimates = session.declare_publisher(KEYS.force_estimate)
-    stop = threading.Event()
-
-    def estimator() -> None:
-        seq = 0
-        while not stop.wait(0.01):
-            seq += 1
-            robot.fake.world.sensor_wrench(time.monotonic())  # updates the spring force, world.fn
-            estimates.put(ForceEstimate(seq=seq, t=time.monotonic(), tick=max(robot.stats()["ticks"], 0),
-                                        force_n=float(robot.fake.world.fn), estimator="psdregnet",
-                                        valid=True).encode())
-
-    feeder = threading.Thread(target=estimator, daemon=True)
-    feeder.start()
+    feeder = FakeEstimates(session, robot)
     try:
         status = request_job(session, KEYS, JobRequest(seq=1, t=0.0, action="start", target_force_n=3.0,
                                                        duration_s=2.0), ready_timeout_s=60.0)
@@ -175,9 +188,7 @@ def test_without_netft_an_acoustic_job_runs_to_done_and_no_wrench_is_published(e
         assert wrenches == []
         assert robot.exit_code is None and controller.alive()
     finally:
-        stop.set()
-        feeder.join(timeout=2.0)
-        estimates.undeclare()
+        feeder.close()
         sub.undeclare()
         events.close()
         session.close()
@@ -200,20 +211,7 @@ def test_the_robots_own_tcp_force_is_published_and_trips_the_controller_whatever
     events = JobEvents(session, KEYS)
     arm: list[ArmWrench] = []
     sub = session.declare_subscriber(KEYS.force_arm, lambda s: arm.append(ArmWrench.decode(s.payload.to_bytes())))
-    estimates = session.declare_publisher(KEYS.force_estimate)
-    stop = threading.Event()
-
-    def estimator() -> None:
-        seq = 0
-        while not stop.wait(0.01):
-            seq += 1
-            robot.fake.world.sensor_wrench(time.monotonic())
-            estimates.put(ForceEstimate(seq=seq, t=time.monotonic(), tick=max(robot.stats()["ticks"], 0),
-                                        force_n=min(float(robot.fake.world.fn), 3.0), estimator="psdregnet",
-                                        valid=True).encode())
-
-    feeder = threading.Thread(target=estimator, daemon=True)
-    feeder.start()
+    feeder = FakeEstimates(session, robot, cap_n=3.0)
     try:
         # UR base frame = world turned by pi about z: the base x of the robot's answer is world -x
         receive.tcp_force = [0.5, 0.0, 0.0, 0.0, 0.0, 0.0]
@@ -237,9 +235,7 @@ def test_the_robots_own_tcp_force_is_published_and_trips_the_controller_whatever
             final.reason
         assert any(m.normal_force_n == 20.0 for m in arm)
     finally:
-        stop.set()
-        feeder.join(timeout=2.0)
-        estimates.undeclare()
+        feeder.close()
         sub.undeclare()
         events.close()
         session.close()
