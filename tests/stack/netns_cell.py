@@ -78,14 +78,24 @@ class NetnsCell:
 
     def create_network(self) -> None:
         for ns in (self.cell_ns, self.est_ns):
-            result = _ip("netns", "add", ns, check=False)
-            if result.returncode != 0:
-                raise NetnsUnavailable(f"ip netns add {ns} failed: {result.stderr.strip()}")
-            self._created.append(ns)
-        _ip("link", "add", self.cell_if, "type", "veth", "peer", "name", self.est_if)
-        _ip("link", "set", self.cell_if, "netns", self.cell_ns)
-        _ip("link", "set", self.est_if, "netns", self.est_ns)
-        for ns, dev, addr in ((self.cell_ns, self.cell_if, CELL_IP), (self.est_ns, self.est_if, ESTIMATOR_IP)):
+            self.add_namespace(ns)
+        self.add_veth((self.cell_ns, self.cell_if, CELL_IP), (self.est_ns, self.est_if, ESTIMATOR_IP))
+
+    def add_namespace(self, ns: str) -> None:
+        """Create network namespace ``ns`` (deleted again by :meth:`close`)."""
+        result = _ip("netns", "add", ns, check=False)
+        if result.returncode != 0:
+            raise NetnsUnavailable(f"ip netns add {ns} failed: {result.stderr.strip()}")
+        self._created.append(ns)
+
+    @staticmethod
+    def add_veth(*ends: tuple[str, str, str]) -> None:
+        """A veth pair between two namespaces: ``(namespace, device, address)`` per end, each a /30
+        address with the device and loopback up."""
+        (ns_a, dev_a, _), (ns_b, dev_b, _) = ends
+        _ip("link", "add", dev_a, "type", "veth", "peer", "name", dev_b)
+        for ns, dev, addr in ends:
+            _ip("link", "set", dev, "netns", ns)
             _ip("-n", ns, "addr", "add", f"{addr}/30", "dev", dev)
             _ip("-n", ns, "link", "set", "lo", "up")
             _ip("-n", ns, "link", "set", dev, "up")

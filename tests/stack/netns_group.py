@@ -29,17 +29,8 @@ class NetnsEstimatorGroup(NetnsCell):
 
     def create_network(self) -> None:
         super().create_network()
-        result = _ip("netns", "add", self.est2_ns, check=False)
-        if result.returncode != 0:
-            raise RuntimeError(f"ip netns add {self.est2_ns} failed: {result.stderr.strip()}")
-        self._created.append(self.est2_ns)
-        _ip("link", "add", self.cell_if2, "type", "veth", "peer", "name", self.est_if2)
-        _ip("link", "set", self.cell_if2, "netns", self.cell_ns)
-        _ip("link", "set", self.est_if2, "netns", self.est2_ns)
-        for ns, dev, addr in ((self.cell_ns, self.cell_if2, CELL_IP2), (self.est2_ns, self.est_if2, ESTIMATOR2_IP)):
-            _ip("-n", ns, "addr", "add", f"{addr}/30", "dev", dev)
-            _ip("-n", ns, "link", "set", "lo", "up")
-            _ip("-n", ns, "link", "set", dev, "up")
+        self.add_namespace(self.est2_ns)
+        self.add_veth((self.cell_ns, self.cell_if2, CELL_IP2), (self.est2_ns, self.est_if2, ESTIMATOR2_IP))
         _ip("netns", "exec", self.cell_ns, "sysctl", "-q", "-w", "net.ipv4.ip_forward=1")
         _ip("-n", self.est_ns, "route", "add", "10.250.0.4/30", "via", "10.250.0.1")
         _ip("-n", self.est2_ns, "route", "add", "10.250.0.0/30", "via", CELL_IP2)
