@@ -40,6 +40,8 @@ import numpy as np
 
 from afrg_shared.config import ConfigError, setting
 
+from .free_speed import ReferencedEncoder
+
 MATERIALS = ("sus304", "aa6061")
 #: wear-model file format
 FORMAT = "afrg-disc-wear-model"
@@ -177,11 +179,11 @@ def frames_free_speed_hz(encoder) -> float | None:
     free speed (a ``ReferencedEncoder`` that corrects) the peaks are in the nominal tool's terms,
     so ``nominal_hz``; else the measured reference, or None before one. The audio service and
     the in-process cell both ask this, so they compute the same speed drop."""
-    settings = getattr(encoder, "settings", None)
-    if settings is not None and getattr(settings, "measure", False) and getattr(settings, "correct", False):
-        return float(settings.nominal_hz)
-    ref = getattr(encoder, "reference", None)
-    return ref.hz if ref is not None else None
+    if not isinstance(encoder, ReferencedEncoder):
+        return None  # the plain encoder measures no reference
+    if encoder.settings.measure and encoder.settings.correct:
+        return float(encoder.settings.nominal_hz)
+    return encoder.reference.hz if encoder.reference is not None else None
 
 
 @dataclass(frozen=True)

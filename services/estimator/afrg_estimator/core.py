@@ -50,14 +50,10 @@ class Pending:
     reason: str
 
 
-#: An output beyond this is not a force (a message could not carry it either): invalid.
-OUTPUT_LIMIT_N = MAX_FORCE_N
-
-
 def gated(force_n: float, confidence: float, reason: str, min_confidence: float) -> Estimate:
     """The estimate of a full stack: invalid when its confidence is below ``min_confidence``,
-    or when the network's output is not a finite force within ``OUTPUT_LIMIT_N``."""
-    if not (math.isfinite(force_n) and abs(force_n) <= OUTPUT_LIMIT_N):
+    or when the network's output is not a finite force a message can carry (``MAX_FORCE_N``)."""
+    if not (math.isfinite(force_n) and abs(force_n) <= MAX_FORCE_N):
         return Estimate(0.0, False, 0.0, f"network output {force_n!r} is not a force")
     return Estimate(force_n, confidence >= min_confidence, confidence, reason)
 
