@@ -308,7 +308,7 @@ class ProcessTruth(Message):
     contact_fraction: float = f64(0.0, 1.0, default=0.0)
 
 
-JOB_KINDS = ("fixed-point", "line", "trials")
+JOB_KINDS = ("fixed-point", "line", "trials", "calibrate")
 JOB_ACTIONS = ("start", "stop", "status")
 FEEDBACK_SOURCES = ("acoustic", "baseline", "ft")
 

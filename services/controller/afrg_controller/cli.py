@@ -25,14 +25,18 @@ def _run_controller(argv: list[str]) -> int:
 
 def grind_parser() -> argparse.ArgumentParser:
     parser = service_parser("afrg grind", "Submit a grinding job to a running stack and wait for its result.")
-    parser.add_argument("job", nargs="?", default="fixed-point", choices=("fixed-point", "line", "trials"))
+    parser.add_argument("job", nargs="?", default="fixed-point", choices=("fixed-point", "line", "trials", "calibrate"),
+                        help="calibrate: the few-shot calibration protocol, ramped and stepped passes from 1 N up "
+                             "to --force (default 7 N), --duration in contact in all (default 60 s); run it under "
+                             "F/T feedback and record it for afrg calibrate (docs/estimator.md)")
     parser.add_argument("--force", type=float, default=0.0, metavar="N",
                         help="target normal force (default: the controller's controller.target_force_n)")
     parser.add_argument("--ramp-s", type=float, default=0.0, metavar="S",
                         help="ramp the target up from contact over S seconds (the paper's continuous "
                              "dataset mode; default 0: the target from contact on)")
-    parser.add_argument("--duration", type=float, default=10.0, metavar="S",
-                        help="time in contact per point (fixed-point, trials)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="time in contact per point (fixed-point, trials; default 10 s), in all (calibrate; "
+                             "default 60 s)")
     parser.add_argument("--feed-rate", type=float, default=0.002, metavar="M_S", help="line feed rate v_f")
     parser.add_argument("--length", type=float, default=0.05, metavar="M", help="line length along +x")
     parser.add_argument("--points", default="", metavar="M,M,...",
@@ -64,7 +68,8 @@ def _run_grind(argv: list[str]) -> int:
         print(f"afrg grind: --points {args.points!r} must be comma-separated numbers (metres)")
         return 2
     return run_grind(settings, GrindArgs(job=args.job, target_force_n=args.force, ramp_s=args.ramp_s,
-                                         duration_s=args.duration,
+                                         duration_s=args.duration if args.duration is not None
+                                         else 60.0 if args.job == "calibrate" else 10.0,
                                          feed_rate_m_s=args.feed_rate, length_m=args.length, points_m=points,
                                          repetitions=args.repetitions, job_id=args.job_id,
                                          timeout_s=args.timeout, ready_timeout_s=args.wait_ready, stop=args.stop, status=args.status,

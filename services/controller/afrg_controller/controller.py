@@ -137,7 +137,7 @@ class Controller:
         self._feedback = _Sample()
         self._feedback_new = False
         self._measured = _Sample()
-        #: the last reason the feedback source gave for an invalid sample ("" if none)
+        #: why the feedback source marked its samples since the last valid one invalid ("" if none)
         self.last_invalid_feedback_reason = ""
         #: recent F/T readings (t_s, N) for the bias; bounded by count, trimmed by time at use
         self._measured_history: deque[tuple[float, float]] = deque(maxlen=4096)
@@ -207,6 +207,7 @@ class Controller:
             return False
         self._feedback = _Sample(float(t_s), f)
         self._feedback_new = True
+        self.last_invalid_feedback_reason = ""  # it explains only samples newer than the last valid one
         return True
 
     def update_measured_force(self, t_s: float, force_n: float) -> bool:
@@ -483,9 +484,9 @@ class Controller:
     # ================================================================ internals
 
     def _target_now(self, t_s: float) -> float:
-        """The force target of this period: the job's, or on its ramp from the contact threshold."""
-        target = self.job.target_force_n
-        ramp_s = self.job.ramp_s
+        """The force target of this period: the pass's, or on its ramp from the contact threshold."""
+        target = self.job.target_of(self._pass)
+        ramp_s = self.job.ramp_of(self._pass)
         if ramp_s <= 0.0:
             return target
         start = min(self.settings.contact_threshold_n, target)
@@ -679,8 +680,9 @@ class Controller:
         if self.job is not None and job_id == self.job.job_id:
             # every event of a job names its set point: a recorder or a viewer that joins late,
             # or never saw the request, still labels the pass (afrg dataset record, telemetry)
-            metrics.setdefault("target_force_n", float(self.job.target_force_n))
-            metrics.setdefault("ramp_s", float(self.job.ramp_s))
+            current = self._pass if self._pass is not None else self.job.passes[0]
+            metrics.setdefault("target_force_n", float(self.job.target_of(current)))
+            metrics.setdefault("ramp_s", float(self.job.ramp_of(current)))
         return JobStatus(seq=self._seq, t=max(0.0, float(t_s)), job_id=job_id, state=state, reason=reason[:1024],
                          progress=float(min(max(progress, 0.0), 1.0)), metrics=metrics)
 
@@ -712,8 +714,8 @@ class Controller:
         if not log.t_s:
             return
         t = np.array(log.t_s)
-        target = self.job.target_force_n
-        settle = self.settings.metrics_settle_s + self.job.ramp_s  # steady state: after the ramp
+        target = self.job.target_of(self._pass)
+        settle = self.settings.metrics_settle_s + self.job.ramp_of(self._pass)  # steady state: after the ramp
         for values, sink in ((log.measured_n, self._pass_metrics), (log.feedback_n, self._pass_metrics_feedback)):
             f = np.array(values)
             ok = np.isfinite(f)

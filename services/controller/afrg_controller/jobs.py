@@ -8,13 +8,20 @@ grind -> retract at one place of the edge. Edge coordinates are metres from the 
   contact for ``duration_s``;
 * ``line``: one pass from ``points_m[0]`` (same default) over ``length_m`` at
   ``feed_rate_m_s``;
-* ``trials``: ``repetitions`` rounds over ``points_m``, ``duration_s`` in contact at each.
+* ``trials``: ``repetitions`` rounds over ``points_m``, ``duration_s`` in contact at each;
+* ``calibrate``: the few-shot calibration protocol (:func:`calibration_passes`): ramped and
+  stepped fixed-point passes from ``CALIBRATION_LOW_N`` up to ``target_force_n`` (0: up to
+  ``CALIBRATION_HIGH_N``), ``duration_s`` in contact in all, spread over ``points_m`` (default:
+  the whole edge). Each pass has its own target; run it under F/T feedback and record it
+  (``afrg dataset record``) for ``afrg calibrate`` (docs/estimator.md, "Calibration").
 
-``target_force_n = 0`` asks for the configured ``controller.target_force_n``.
+``target_force_n = 0`` asks for the configured ``controller.target_force_n`` (``calibrate``:
+``CALIBRATION_HIGH_N``).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,6 +31,16 @@ from afrg_shared.messages import JobRequest
 from .config import ControllerSettings
 
 MAX_FEED_RATE_M_S = 0.05
+#: The calibration protocol's force range (issue 16: 1-7 N) and its share of ramped contact time.
+CALIBRATION_LOW_N = 1.0
+CALIBRATION_HIGH_N = 7.0
+CALIBRATION_RAMP_PASSES = 2
+CALIBRATION_STEP_PASSES = 6
+CALIBRATION_RAMP_SHARE = 0.5
+#: A ramped calibration pass ramps over this share of its contact time, then holds the top force.
+CALIBRATION_RAMP_FRACTION = 0.9
+#: Default calibration points keep this far from the edge's ends (as the dataset collection does).
+CALIBRATION_EDGE_MARGIN_M = 0.004
 
 
 class JobRefused(ValueError):
@@ -39,6 +56,8 @@ class Pass:
     feed_rate_m_s: float  # 0 for a fixed point
     contact_s: float  # fixed point: time in contact; line: 0 (ends when the line is done)
     label: str
+    target_force_n: float = math.nan  # NaN: the job's target (calibrate: each pass its own)
+    ramp_s: float = math.nan  # NaN: the job's ramp
 
     @property
     def grind_s(self) -> float:
@@ -59,6 +78,42 @@ class JobPlan:
     def total_grind_s(self) -> float:
         return sum(p.grind_s for p in self.passes)
 
+    def target_of(self, p: Pass) -> float:
+        """The force target of pass ``p`` (N): its own, else the job's."""
+        return self.target_force_n if math.isnan(p.target_force_n) else p.target_force_n
+
+    def ramp_of(self, p: Pass) -> float:
+        """The ramp of pass ``p`` (s): its own, else the job's."""
+        return self.ramp_s if math.isnan(p.ramp_s) else p.ramp_s
+
+
+def calibration_passes(high_n: float, contact_s: float, points_m) -> tuple[Pass, ...]:
+    """The calibration protocol: ``CALIBRATION_RAMP_PASSES`` passes ramping from contact up to
+    ``high_n`` (over ``CALIBRATION_RAMP_FRACTION`` of the pass, then holding it), sharing
+    ``CALIBRATION_RAMP_SHARE`` of ``contact_s``, and ``CALIBRATION_STEP_PASSES`` passes stepped
+    to levels evenly spaced from ``CALIBRATION_LOW_N`` to ``high_n`` sharing the rest; pass ``k``
+    grinds at ``points_m[k % len(points_m)]``. Ramps and steps alternate (low steps first), so a
+    protocol cut short still spans the range."""
+    if not high_n > CALIBRATION_LOW_N:
+        raise JobRefused(f"target_force_n = {high_n:g} N: a calibration needs a top force above "
+                         f"{CALIBRATION_LOW_N:g} N")
+    ramp_s = CALIBRATION_RAMP_SHARE * contact_s / CALIBRATION_RAMP_PASSES
+    step_s = (1.0 - CALIBRATION_RAMP_SHARE) * contact_s / CALIBRATION_STEP_PASSES
+    levels = np.linspace(CALIBRATION_LOW_N, high_n, CALIBRATION_STEP_PASSES)
+    steps = [(float(f), 0.0, step_s, f"calibrate step {f:.2f} N") for f in levels]
+    ramps = [(high_n, CALIBRATION_RAMP_FRACTION * ramp_s, ramp_s, f"calibrate ramp to {high_n:g} N")
+             for _ in range(CALIBRATION_RAMP_PASSES)]
+    order = []
+    while steps or ramps:  # steps low first, a ramp after every few steps
+        for _ in range(max(1, CALIBRATION_STEP_PASSES // CALIBRATION_RAMP_PASSES)):
+            if steps:
+                order.append(steps.pop(0))
+        if ramps:
+            order.append(ramps.pop(0))
+    return tuple(Pass(points_m[k % len(points_m)], points_m[k % len(points_m)], 0.0, duration, label,
+                      target_force_n=target, ramp_s=ramp)
+                 for k, (target, ramp, duration, label) in enumerate(order))
+
 
 def plan_job(request: JobRequest, settings: ControllerSettings, job_id: str) -> JobPlan:
     """Validate ``request`` against the cell and the safety limits; raise :class:`JobRefused`."""
@@ -66,7 +121,7 @@ def plan_job(request: JobRequest, settings: ControllerSettings, job_id: str) -> 
     g = s.geometry
     f = request.target_force_n
     if f == 0.0:  # "no target given": the cell's configured default
-        f = s.target_force_n
+        f = CALIBRATION_HIGH_N if request.job == "calibrate" else s.target_force_n
     if f < 0.0:
         raise JobRefused(f"target_force_n = {f:g} N is negative; a grinding force presses into the work (> 0)")
     if f <= s.contact_threshold_n:
@@ -116,6 +171,19 @@ def plan_job(request: JobRequest, settings: ControllerSettings, job_id: str) -> 
             raise JobRefused(f"duration_s = {request.duration_s:g} s must be positive")
         passes = tuple(Pass(p, p, 0.0, request.duration_s, f"trial {r}.{i}")
                        for r in range(request.repetitions) for i, p in enumerate(points))
+    elif request.job == "calibrate":
+        if request.duration_s <= 0.0:
+            raise JobRefused(f"duration_s = {request.duration_s:g} s (the calibration's time in contact) "
+                             "must be positive")
+        if request.ramp_s != 0.0:
+            raise JobRefused(f"ramp_s = {request.ramp_s:g} s: a calibration job sets its own ramps; send 0")
+        if points:
+            spread = [check_point(p, f"points_m[{i}]") for i, p in enumerate(points)]
+        else:  # the whole edge, a new place for every pass (no pass grinds into another's groove)
+            margin = min(CALIBRATION_EDGE_MARGIN_M, 0.25 * (hi - lo))
+            spread = [float(p) for p in np.linspace(lo + margin, hi - margin,
+                                                    CALIBRATION_RAMP_PASSES + CALIBRATION_STEP_PASSES)]
+        passes = calibration_passes(f, request.duration_s, spread)
     else:  # the codec only admits JOB_KINDS; guard anyway
         raise JobRefused(f"unknown job kind {request.job!r}")
     plan = JobPlan(job_id, request.job, f, passes, request.ramp_s)
