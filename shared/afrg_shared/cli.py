@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Any, Callable, Mapping, Sequence, TypeVar
 
-from .config import ConfigError, RuntimeSettings, load_config
+from .config import ZENOH_MODES, ConfigError, RuntimeSettings, load_config
 
 T = TypeVar("T", bound=RuntimeSettings)
 
@@ -68,6 +68,10 @@ def service_parser(prog: str, description: str) -> argparse.ArgumentParser:
                         help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
     parser.add_argument("--listen", metavar="ENDPOINT", action="append",
                         help="Zenoh endpoint to listen on (repeatable)")
+    parser.add_argument("--zenoh-mode", choices=ZENOH_MODES,
+                        help="peer (default) or client: a service on another host than the router is best "
+                             "a client, whose link to the router Zenoh re-opens after any partition "
+                             "(docs/multihost.md)")
     return parser
 
 
@@ -82,6 +86,8 @@ def config_from_args(cls: type[T], args: argparse.Namespace, extra_overrides: Se
         overrides.append("zenoh.connect=[" + ",".join(map(toml_str, args.connect)) + "]")
     if args.listen:
         overrides.append("zenoh.listen=[" + ",".join(map(toml_str, args.listen)) + "]")
+    if getattr(args, "zenoh_mode", None):
+        overrides.append(f"zenoh.mode={toml_str(args.zenoh_mode)}")
     overrides.extend(extra_overrides)
     return load_config(cls, file=args.config, data=data, overrides=overrides)
 

@@ -291,11 +291,15 @@ def to_dict(cfg: Any) -> dict:
 # Settings shared by every service
 
 
+#: How a process can join the Zenoh network (``zenoh.mode``).
+ZENOH_MODES = ("peer", "client", "router")
+
+
 @dataclass(frozen=True)
 class ZenohSettings:
     """How a process joins the Zenoh network. Multicast scouting is off unless asked for."""
 
-    mode: str = setting("peer", choices=("peer", "client", "router"))
+    mode: str = setting("peer", choices=ZENOH_MODES)
     connect: list[str] = setting(default_factory=list, help="endpoints, e.g. tcp/127.0.0.1:7447")
     listen: list[str] = setting(default_factory=list)
     multicast_scouting: bool = setting(False)
@@ -306,6 +310,11 @@ class ZenohSettings:
                 proto, sep, addr = ep.partition("/")
                 if not sep or proto not in ("tcp", "udp", "tls", "quic", "unixsock-stream", "ws") or not addr:
                     raise ConfigError(f"zenoh.{name} endpoint {ep!r} must look like tcp/127.0.0.1:7447")
+        if self.mode == "client" and self.listen:
+            raise ConfigError("zenoh.listen: a client listens nowhere (it reaches everything through the router "
+                              f"it connects to); drop {list(self.listen)} or use zenoh.mode = \"peer\"")
+        if self.mode == "client" and not self.connect:
+            raise ConfigError("zenoh.connect: a client needs the endpoint of a router to connect to")
 
 
 @dataclass(frozen=True)

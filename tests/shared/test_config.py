@@ -56,6 +56,7 @@ def test_zenoh_endpoints_come_from_comma_separated_environment():
     ("time.control_rate_hz=-5", "time.control_rate_hz = -5.0 is out of range"),
     ("zenoh.connect=['127.0.0.1:7447']", "zenoh.connect endpoint '127.0.0.1:7447'"),
     ("cell='a/b'", "cell"),
+    ("zenoh.mode='client'", "zenoh.connect: a client needs the endpoint of a router"),
 ])
 def test_errors_name_the_field_value_and_range(override, fragment):
     with pytest.raises(ConfigError) as err:
@@ -92,3 +93,17 @@ def test_check_settings_holds_directly_constructed_dataclasses_to_the_same_bound
         check_settings(ToolConfig(tool=ToolSettings(disc_radius_m=1.0)))
     with pytest.raises(ConfigError, match=r"trials = 'x' must be an integer"):
         check_settings(ToolSettings(trials="x"))
+
+
+def test_a_client_that_is_told_to_listen_is_refused_naming_the_field():
+    with pytest.raises(ConfigError, match="zenoh.listen: a client listens nowhere"):
+        load_config(ToolConfig, env={}, overrides=["zenoh.mode='client'", "zenoh.connect=['tcp/127.0.0.1:7447']",
+                                                   "zenoh.listen=['tcp/127.0.0.1:9000']"])
+
+
+def test_the_zenoh_mode_option_makes_a_service_a_client_of_its_router():
+    from afrg_shared.cli import config_from_args, service_parser
+
+    args = service_parser("afrg x", "").parse_args(["--connect", "tcp/127.0.0.1:7447", "--zenoh-mode", "client"])
+    cfg = config_from_args(ToolConfig, args)
+    assert cfg.zenoh.mode == "client" and cfg.zenoh.connect == ["tcp/127.0.0.1:7447"] and cfg.zenoh.listen == []

@@ -8,8 +8,11 @@ nothing in the root namespace routes to them), and starts the services inside wi
 by that PID. :meth:`NetnsCell.close` stops them and deletes both namespaces (which also removes
 the veth pair); it runs even when start-up fails half way.
 
-Every peer listens on its namespace's veth address: Zenoh routes data only over direct peer
-links, so a peer must listen where the other host can reach it (``afrg_shared.session``).
+The cell's services are peers listening on the cell namespace's veth address; the estimator,
+across the link, is a Zenoh client of the router, as docs/multihost.md recommends for a service on
+another host: Zenoh re-opens a client's link to its router after any partition, while the direct
+peer links the router introduces are opened once and, after a partition the two ends noticed at
+different times, may never be again.
 """
 
 from __future__ import annotations
@@ -106,8 +109,11 @@ class NetnsCell:
 
     # ------------------------------------------------------------------ processes
 
-    def _common(self, listen_ip: str) -> list[str]:
-        return ["--connect", self.router_endpoint, "--cell", self.cell, "--listen", f"tcp/{listen_ip}:0",
+    def _common(self, listen_ip: str | None) -> list[str]:
+        """The options of a service in the cell's namespace (``listen_ip``: a peer listening there)
+        or, ``None``, across the link: a Zenoh client of the router (docs/multihost.md)."""
+        where = ["--listen", f"tcp/{listen_ip}:0"] if listen_ip else ["--zenoh-mode", "client"]
+        return ["--connect", self.router_endpoint, "--cell", self.cell, *where,
                 "--set", 'time.mode="lockstep"', "--set", f"time.control_rate_hz={self.rate_hz}"]
 
     def _start(self, name: str, ns: str, argv: list[str], log_name: str | None = None) -> ManagedProcess:
@@ -117,7 +123,7 @@ class NetnsCell:
         return proc
 
     def estimator_argv(self) -> list[str]:
-        return afrg_argv("estimator", *self._common(ESTIMATOR_IP), "--kind", "psdregnet",
+        return afrg_argv("estimator", *self._common(None), "--kind", "psdregnet",
                          "--model", str(self.model_path))
 
     def start(self) -> None:

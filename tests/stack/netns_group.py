@@ -1,15 +1,16 @@
 """Two estimator "hosts" for one cell: :class:`~netns_cell.NetnsCell` plus a third namespace.
 
 The second estimator namespace hangs off the cell's namespace by its own veth pair
-(``10.250.0.5/30`` on the cell side, ``10.250.0.6/30`` on the estimator side); the cell's
-namespace forwards between the two links, so each estimator host reaches the router and the
-other host. Both estimators run in one ``estimator.group``: the cell is served by the one
-rendezvous hashing picks among the live members, and by the other once that one is gone.
+(``10.250.0.5/30`` on the cell side, ``10.250.0.6/30`` on the estimator side). Each estimator is
+a Zenoh client of the router (as the first one in :class:`~netns_cell.NetnsCell`): the two hosts
+need no route to each other, the second one only one to the router's address. Both estimators run in one ``estimator.group``: the cell is
+served by the one rendezvous hashing picks among the live members, and by the other once that
+one is gone.
 """
 
 from __future__ import annotations
 
-from netns_cell import ESTIMATOR_IP, NetnsCell, _ip
+from netns_cell import NetnsCell, _ip
 
 from afrg_shared.procs import afrg_argv
 
@@ -25,18 +26,16 @@ class NetnsEstimatorGroup(NetnsCell):
         super().__init__(*args, **kwargs)
         self.est2_ns = self.est_ns + "2"
         self.cell_if2, self.est_if2 = self.cell_if + "b", self.est_if + "b"
-        self.hosts = {"e1": (self.est_ns, ESTIMATOR_IP), "e2": (self.est2_ns, ESTIMATOR2_IP)}
 
     def create_network(self) -> None:
         super().create_network()
         self.add_namespace(self.est2_ns)
         self.add_veth((self.cell_ns, self.cell_if2, CELL_IP2), (self.est2_ns, self.est_if2, ESTIMATOR2_IP))
-        _ip("netns", "exec", self.cell_ns, "sysctl", "-q", "-w", "net.ipv4.ip_forward=1")
-        _ip("-n", self.est_ns, "route", "add", "10.250.0.4/30", "via", "10.250.0.1")
+        # the router listens on the first link's address: the second host reaches it through its own link
         _ip("-n", self.est2_ns, "route", "add", "10.250.0.0/30", "via", CELL_IP2)
 
     def member_argv(self, member: str) -> list[str]:
-        return afrg_argv("estimator", *self._common(self.hosts[member][1]), "--kind", "psdregnet",
+        return afrg_argv("estimator", *self._common(None), "--kind", "psdregnet",
                          "--model", str(self.model_path), "--cell", f"home-{member}", "--cells", self.cell,
                          "--set", f'estimator.group="{GROUP}"', "--set", f'estimator.member="{member}"')
 

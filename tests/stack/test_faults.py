@@ -57,7 +57,11 @@ def _assert_safe_fault(final: dict, label: str) -> dict:
     assert age is not None, final["reason"]
     controller_delay = int(age.group(1))
     assert 1 <= controller_delay <= watchdog, final["reason"]
-    assert 1 <= driver_delay <= watchdog, final
+    # The driver is a second subscriber: each peer gets its own copy of an estimate, so the last
+    # one in flight when the link went or the host died can reach the controller and not the
+    # driver, or the reverse; one period is all that can differ between the two views.
+    assert abs(driver_delay - controller_delay) <= 1, final
+    assert 1 <= driver_delay <= watchdog + 1, final
     assert final["max_fn_true_n"] < SETTINGS.force_limit_n, final
     assert final["max_fn_true_n"] > 1.0, final  # it was grinding when the estimator went away
     assert final["lift_tick"] is not None and final["lift_tick"] - final["fault_tick"] <= LIFT_BOUND_PERIODS, final
