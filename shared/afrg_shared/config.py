@@ -331,6 +331,11 @@ class TimeSettings:
     # real cell's does, so the estimator works on tick i while the simulator steps.
     feedback_delay_ticks: int = setting(0, lo=0, hi=1,
                                         help="lock-step: command i uses the force feedback of tick i - this")
+    # Real time on a shared machine: the loop's processes must not wait behind batch work for a
+    # core (docs/architecture.md, "Real time on a shared machine").
+    realtime_priority: int = setting(0, lo=0, hi=99,
+                                     help="real time: SCHED_FIFO priority of the service's threads "
+                                          "(0: the normal scheduler; needs CAP_SYS_NICE, else a warning)")
 
 
 @dataclass(frozen=True)

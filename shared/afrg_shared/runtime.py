@@ -13,7 +13,9 @@ dropped, counted and logged once per burst instead of reaching (or crashing) the
 
 from __future__ import annotations
 
+import gc
 import logging
+import os
 import signal
 import threading
 import time
@@ -24,7 +26,7 @@ from typing import Callable, Generic, TypeVar
 import msgpack
 import zenoh
 
-from .config import RuntimeSettings
+from .config import RuntimeSettings, TimeSettings
 from .keys import CellKeys
 from .codec import MAX_ERROR_CHARS, clip_text
 from .messages import Message, MessageError, decode_any
@@ -124,12 +126,14 @@ class Service:
         return self._session
 
     def __enter__(self) -> "Service":
+        apply_realtime_priority(self.settings.time, self.log)  # before Zenoh starts its threads
         self._session = self._external_session or open_session(self.settings.zenoh)
         self._declared.append(self._session.liveliness().declare_token(self.keys.health(self.name)))
         self._declared.append(self._session.declare_queryable(self.keys.stats(self.name), self._on_stats_query))
         if self._handle_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGTERM, signal.SIGINT):
                 self._old_handlers[sig] = signal.signal(sig, self._on_signal)
+            freeze_start_up_heap()  # the process is this service's: what it loaded stays
         self.log.info("started on cell %s (zenoh %s, connect=%s, listen=%s)", self.settings.cell,
                       self.settings.zenoh.mode, list(self.settings.zenoh.connect),
                       list(self.settings.zenoh.listen))
@@ -344,6 +348,46 @@ class Service:
                 query.reply_err(f"query handler for {key} failed".encode())
 
         self._declared.append(self.session.declare_queryable(key, on_query))
+
+
+def freeze_start_up_heap() -> None:
+    """Keep everything allocated so far (imports, the model, the MuJoCo scene) out of Python's
+    cyclic garbage collector from now on.
+
+    A full collection walks every tracked object: in the estimator's process (~170,000 objects
+    once torch and the model are loaded) one took 120 ms on this machine, and it came about 13 s
+    into every real-time run, stalling the estimates past the controller's 40 ms watchdog. After
+    ``gc.freeze()`` a full collection walks only what the loop allocated since.
+    """
+    gc.collect()
+    gc.freeze()
+
+
+def apply_realtime_priority(settings: TimeSettings, log: logging.Logger) -> bool:
+    """In real time with ``time.realtime_priority`` > 0, run every thread of this process under
+    ``SCHED_FIFO`` at that priority: those started so far (a BLAS pool the imports made works for
+    the control step too) and, since Linux threads inherit the policy, those started from now on.
+
+    A priority it may not take (no ``CAP_SYS_NICE``, not Linux) is logged and the service runs on
+    the normal scheduler. Returns whether the priority was taken.
+    """
+    priority = settings.realtime_priority
+    if settings.mode != "realtime" or priority <= 0:
+        return False
+    try:
+        param = os.sched_param(priority)
+        os.sched_setscheduler(0, os.SCHED_FIFO, param)
+        for tid in os.listdir("/proc/self/task"):
+            try:
+                os.sched_setscheduler(int(tid), os.SCHED_FIFO, param)
+            except ProcessLookupError:
+                pass  # the thread ended meanwhile
+    except (AttributeError, OSError) as exc:  # AttributeError: no sched_setscheduler on this OS
+        log.warning("time.realtime_priority = %d not taken (%s): running on the normal scheduler, "
+                    "so other work on this machine delays the loop", priority, exc)
+        return False
+    log.info("real-time priority: SCHED_FIFO %d", priority)
+    return True
 
 
 def query_stats(session: zenoh.Session, keys: CellKeys, service: str, timeout_s: float = 2.0) -> dict | None:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from typing import Callable
 
 import numpy as np
@@ -41,6 +42,27 @@ SERVICE_NAME = "controller"
 
 #: Lock-step wait per tick for feedback that has gone silent (see _run_lockstep).
 STALE_FEEDBACK_WAIT_S = 0.005
+
+
+class ArrivalGaps:
+    """Wall-clock gaps between arrivals of one input (the feedback): in real time the watchdog
+    trips on them, so the stats say how close a run came (``max_ms``, ``p99_ms``)."""
+
+    def __init__(self, keep: int = 100_000) -> None:
+        self._gaps_s: deque[float] = deque(maxlen=keep)
+        self._last: float | None = None
+
+    def arrived(self, now_s: float) -> None:
+        if self._last is not None:
+            self._gaps_s.append(now_s - self._last)
+        self._last = now_s
+
+    def figures(self) -> dict:
+        gaps = np.asarray(self._gaps_s) * 1e3
+        if not gaps.size:
+            return {"count": 0, "p50_ms": None, "p99_ms": None, "max_ms": None}
+        return {"count": int(gaps.size), "p50_ms": float(np.percentile(gaps, 50)),
+                "p99_ms": float(np.percentile(gaps, 99)), "max_ms": float(gaps.max())}
 
 
 class ControllerNode:
@@ -62,6 +84,7 @@ class ControllerNode:
         # pipelined lock-step: feedback held back until the command after its tick's
         self.feedback_delay = config.time.feedback_delay_ticks if self.lockstep else 0
         self.held_feedback: dict[int, tuple[float, bool, str]] = {}
+        self.feedback_gaps = ArrivalGaps()  # of valid feedback, wall clock, as this process sees it
         self.now_s = 0.0
         self.cmd_seq = 0
         self.estimator_name = self.settings.feedback_estimator
@@ -105,6 +128,8 @@ class ControllerNode:
 
     def _on_feedback(self, tick: int, force_n: float, valid: bool, reason: str = "") -> None:
         with self.cond:
+            if valid:
+                self.feedback_gaps.arrived(time.monotonic())
             if self.feedback_delay:  # to the core just before the command it is for (_run_lockstep)
                 self.held_feedback[tick] = (force_n, valid, reason)
                 self.feedback_tick = max(self.feedback_tick, tick)
@@ -241,9 +266,11 @@ class ControllerNode:
                                    if not k.startswith(("pass", "feedback_"))})
 
     def _stats(self) -> dict:
+        with self.cond:
+            gaps = self.feedback_gaps.figures()
         with self.lock:
             return {"phase": self.core.phase, "job": self.core.job.job_id if self.core.job else "",
-                    "answered_tick": self.answered_tick, **self.core.counters}
+                    "answered_tick": self.answered_tick, "feedback_gaps": gaps, **self.core.counters}
 
 
 def main(config: ControllerConfig) -> int:

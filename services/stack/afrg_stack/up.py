@@ -72,6 +72,7 @@ class UpOptions:
     no_ft: bool = False  # a simulated cell without F/T sensor (robot_sim.scenario.ft_sensor.enabled = false)
     cells: int = 1  # simulated cells side by side, sharing one estimator
     feedback_delay_ticks: int = 0  # 1: pipelined lock-step (command i uses the feedback of tick i - 1)
+    realtime_priority: int = 10  # real time: SCHED_FIFO priority of the loop's services (0: normal scheduler)
 
     def __post_init__(self) -> None:
         if self.feedback not in FEEDBACK_SOURCES:
@@ -89,6 +90,8 @@ class UpOptions:
                 raise ConfigError(f"external = {name!r} is not one of {list(SERVICES)}")
         if self.feedback_delay_ticks not in (0, 1):
             raise ConfigError(f"feedback_delay_ticks = {self.feedback_delay_ticks} must be 0 or 1")
+        if not 0 <= self.realtime_priority <= 99:
+            raise ConfigError(f"realtime_priority = {self.realtime_priority} is out of range [0, 99]")
         if not 1 <= self.cells <= 64:
             raise ConfigError(f"cells = {self.cells} is out of range [1, 64]")
         CellKeys(self.cell)  # a legal cell name
@@ -104,6 +107,10 @@ class UpOptions:
         return tuple(f"{prefix}{i}" for i in range(self.cells))
 
 
+#: The services in the control loop's path: in real time they run at ``--realtime-priority``.
+LOOP_SERVICES = ("robot_sim", "audio", "estimator", "controller")
+
+
 def service_argv(name: str, opts: UpOptions, endpoint: str, cell: str | None = None) -> list[str]:
     """The command line that runs service ``name`` for ``cell`` (default: the first) of this run."""
     common = ["--connect", endpoint, "--cell", cell or opts.cell_names[0],
@@ -111,6 +118,8 @@ def service_argv(name: str, opts: UpOptions, endpoint: str, cell: str | None = N
               "--set", f'time.mode="{"realtime" if opts.realtime else "lockstep"}"',
               "--set", f"time.control_rate_hz={opts.control_rate_hz}",
               *(["--set", f"time.feedback_delay_ticks={opts.feedback_delay_ticks}"] if opts.feedback_delay_ticks else [])]
+    if opts.realtime and opts.realtime_priority and name in LOOP_SERVICES:
+        common += ["--set", f"time.realtime_priority={opts.realtime_priority}"]
     if name == "robot_sim":
         extra = ["--scenario", opts.scenario] if opts.scenario else []
         if opts.seed is not None:
@@ -267,6 +276,8 @@ class CellRun:
         summary = summarize(trace, self.job_id, opts.target_force_n, geometry.workpiece_start_x_m,
                             geometry.workpiece_length_m)
         sim_stats = query_stats(session, self.keys, health_name("robot_sim")) or {}
+        gaps = ((query_stats(session, self.keys, health_name("controller")) or {}).get("controller") or {}).get(
+            "feedback_gaps") or {}
         times = sorted(trace.t_of_tick.values())
         sim_span = (times[-1] - times[0]) if len(times) > 1 else 0.0
         summary.update({
@@ -285,6 +296,10 @@ class CellRun:
             # lock-step: ticks whose command did not come in time; real time: late periods
             "missed_ticks": int(sim_stats.get("lockstep_misses", 0)) + int(sim_stats.get("late_periods", 0)),
             "invalid_messages": trace.invalid,
+            # wall-clock gaps between valid feedback samples at the controller (real time: what the
+            # watchdog, controller.realtime_watchdog_periods, trips on)
+            "feedback_gap_p99_ms": gaps.get("p99_ms"),
+            "feedback_gap_max_ms": gaps.get("max_ms"),
             "router_endpoint": endpoint,
         })
         return summary
@@ -304,6 +319,10 @@ def _json_default(value):
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return str(value)
+
+
+def _ms(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.1f} ms"
 
 
 def format_summary(s: dict) -> str:
@@ -329,6 +348,7 @@ def format_summary(s: dict) -> str:
         ("mean depth", f"{s['mean_depth_mm']:.3f} mm"),
         ("real-time factor", f"{s['realtime_factor']:.1f}x ({s['mode']})"),
         ("ticks / missed", f"{s['ticks']} / {s['missed_ticks']}"),
+        ("feedback gap p99/max", f"{_ms(s.get('feedback_gap_p99_ms'))} / {_ms(s.get('feedback_gap_max_ms'))}"),
     ]
     return "\n".join(f"  {k:<20} {v}" for k, v in rows)
 
@@ -344,6 +364,9 @@ def _run(argv: list[str]) -> int:
     p.add_argument("--scenario", metavar="FILE", help="simulated cell scenario (TOML)")
     p.add_argument("--seed", type=int, help="scenario seed (default: the scenario's)")
     p.add_argument("--realtime", action="store_true", help="wall-clock time instead of lock-step")
+    p.add_argument("--realtime-priority", type=int, default=UpOptions.realtime_priority, metavar="P",
+                   help="real time: the loop's services run under SCHED_FIFO at P (time.realtime_priority; "
+                        "0: the normal scheduler; without CAP_SYS_NICE they warn and run normally)")
     p.add_argument("--control-rate-hz", type=float, default=100.0)
     p.add_argument("--out", type=Path, default=Path("out/up"))
     p.add_argument("--rerun-connect", metavar="URL", help="also stream to a rerun viewer/relay")
@@ -372,7 +395,7 @@ def _run(argv: list[str]) -> int:
                      rerun_connect=a.rerun_connect, router_listen=a.router_listen, model=a.model, cell=a.cell,
                      external=tuple(a.external), service_listen=a.service_listen, timeout_s=a.timeout_s,
                      free_speed=a.free_speed, no_ft=a.no_ft, cells=a.cells,
-                     feedback_delay_ticks=a.feedback_delay_ticks)
+                     feedback_delay_ticks=a.feedback_delay_ticks, realtime_priority=a.realtime_priority)
     stop_children_on_sigterm()
     try:
         summary = run(opts)
