@@ -56,6 +56,9 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--seconds", type=float, default=5.0, help="with --cells: real-time seconds per N")
     parser.add_argument("--rate-hz", type=float, default=100.0, help="with --cells: each cell's frame rate")
     parser.add_argument("--threads", type=int, default=1, help="with --cells: intra-op threads (GEMM rate too)")
+    parser.add_argument("--realtime-priority", type=int, default=10, metavar="P",
+                        help="with --cells: the estimator and the cells feeding it run under SCHED_FIFO at P, as "
+                             "afrg up --realtime runs a cell (0: the normal scheduler)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     if args.cells:
@@ -147,12 +150,17 @@ def _bench_cells(args) -> int:
     if not counts or min(counts) < 1:
         print(f"afrg bench estimator: --cells {args.cells!r} must be positive integers, e.g. 1,8", file=sys.stderr)
         return 2
-    figures, rows = run(_bundle(args.model), args.model, counts, args.seconds, args.rate_hz, max(1, args.threads))
+    if not 0 <= args.realtime_priority <= 99:
+        print(f"afrg bench estimator: --realtime-priority {args.realtime_priority} must be within 0-99", file=sys.stderr)
+        return 2
+    figures, rows = run(_bundle(args.model), args.model, counts, args.seconds, args.rate_hz, max(1, args.threads),
+                        args.realtime_priority)
     table = format_table(COLUMNS, rows)
     table += (f"\n\nPSDRegNet {figures['flop_per_frame'] / 1e6:.2f} MFLOP per frame; GEMM on {figures['threads']} "
               f"thread(s) (fastest torch.mm, 256^2-1024^2 fp32) {figures['gemm_peak_gflop_s']:.1f} GFLOP/s in this run; "
               "real time "
-              f"{args.seconds:g} s per N at {args.rate_hz:g} Hz over Zenoh (late: estimate after one period)")
+              f"{args.seconds:g} s per N at {args.rate_hz:g} Hz over Zenoh (late: estimate after one period), "
+              + (f"SCHED_FIFO {args.realtime_priority}" if args.realtime_priority else "normal scheduler"))
     report("estimator", figures, table, args.json)
     return 0
 

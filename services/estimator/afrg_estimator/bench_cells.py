@@ -114,15 +114,22 @@ def core_throughput(bundle, cells: int, seconds: float) -> dict:
             "network_frames_per_s": cells / best}
 
 
-def realtime(model_path: str, cells: int, seconds: float, rate_hz: float, n_bins: int, threads: int = 1) -> dict:
-    """N cells' frames at ``rate_hz`` through an ``afrg estimator --cells`` process."""
-    from afrg_shared.config import ZenohSettings
+def realtime(model_path: str, cells: int, seconds: float, rate_hz: float, n_bins: int, threads: int = 1,
+             priority: int = 0) -> dict:
+    """N cells' frames at ``rate_hz`` through an ``afrg estimator --cells`` process; with
+    ``priority`` > 0 the estimator and this process (the cells) run under SCHED_FIFO at it, as
+    ``afrg up --realtime`` runs a cell's loop (docs/architecture.md, "Real time on a shared machine")."""
+    import logging
+
+    from afrg_shared.config import TimeSettings, ZenohSettings
     from afrg_shared.keys import CellKeys, cell_of, cell_pattern, cells_key
     from afrg_shared.messages import ForceEstimate, PsdFrame
     from afrg_shared.procs import ManagedProcess, afrg_argv, free_port, wait_for
-    from afrg_shared.runtime import query_stats
+    from afrg_shared.runtime import apply_realtime_priority, query_stats
     from afrg_shared.session import open_session
 
+    timing = TimeSettings(mode="realtime", control_rate_hz=rate_hz, realtime_priority=priority)
+    apply_realtime_priority(timing, logging.getLogger("afrg.bench"))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     home = CellKeys("benchhome")
     names = [f"bench{i}" for i in range(cells)]
@@ -130,7 +137,8 @@ def realtime(model_path: str, cells: int, seconds: float, rate_hz: float, n_bins
         proc = ManagedProcess("estimator", afrg_argv(
             "estimator", "--model", model_path, "--cells", "bench*", "--cell", home.cell, "--listen", endpoint,
             "--set", 'time.mode="realtime"', "--set", f"time.control_rate_hz={rate_hz}",
-            "--set", f"estimator.intra_op_threads={threads}"), log_dir=logs)
+            "--set", f"estimator.intra_op_threads={threads}", "--set", f"time.realtime_priority={priority}"),
+            log_dir=logs)
         session = open_session(ZenohSettings(connect=[endpoint]))
         try:
             if not wait_for(lambda: query_stats(session, home, "estimator", 0.5) is not None or not proc.alive(),
@@ -185,9 +193,10 @@ def realtime(model_path: str, cells: int, seconds: float, rate_hz: float, n_bins
 
 
 def run(bundle, model_path: str | None, cell_counts: list[int], seconds: float, rate_hz: float,
-        threads: int = 1) -> tuple[dict, list]:
+        threads: int = 1, priority: int = 0) -> tuple[dict, list]:
     """Every figure for each N in ``cell_counts`` on ``threads`` intra-op threads (the GEMM rate
-    too); ``(figures, table rows)``."""
+    too), the real-time part at SCHED_FIFO ``priority`` (0: the normal scheduler); ``(figures,
+    table rows)``."""
     from .core import set_intra_op_threads
     from .modelfile import save_model
 
@@ -204,7 +213,7 @@ def run(bundle, model_path: str | None, cell_counts: list[int], seconds: float, 
             cores.append(core_throughput(bundle, n, min(seconds, 2.0)))
         for n, core in zip(cell_counts, cores):
             gflop, net_gflop = core["frames_per_s"] * flop / 1e9, core["network_frames_per_s"] * flop / 1e9
-            rt = realtime(model_path, n, seconds, rate_hz, bundle.n_bins, threads)
+            rt = realtime(model_path, n, seconds, rate_hz, bundle.n_bins, threads, priority)
             per.append({**core, "gflop_s": gflop, "core_gemm_fraction": gflop / peak, "network_gflop_s": net_gflop,
                         "gemm_fraction": net_gflop / peak, "realtime": rt})
             rows.append([n, core["frames_per_s"], gflop / peak, net_gflop, net_gflop / peak,
@@ -213,6 +222,7 @@ def run(bundle, model_path: str | None, cell_counts: list[int], seconds: float, 
                          (rt["batching"] or {}).get("mean_batch", float("nan"))])
     last = per[-1]
     figures = {"flop_per_frame": flop, "gemm_peak_gflop_s": peak, "threads": threads, "rate_hz": rate_hz,
+               "realtime_priority": priority,
                "per_cells": per,
                "cells": last["cells"], "frames_per_s": last["frames_per_s"], "gemm_fraction": last["gemm_fraction"],
                "latency_p99_ms": last["realtime"]["latency_p99_ms"]}
