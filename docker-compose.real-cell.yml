@@ -17,6 +17,15 @@ x-real: &real
     AFRG_CELL: ${AFRG_CELL:-cell0}
     AFRG_ZENOH_CONNECT: tcp/127.0.0.1:${AFRG_ROUTER_PORT:-7447}
     AFRG_TIME_MODE: realtime
+# The control loop's services (robot_ur, audio, estimator, controller) run under SCHED_FIFO so other
+# work on the cell's PC cannot delay them past the controller's watchdog (docs/architecture.md,
+# "Real time on a shared machine"); without CAP_SYS_NICE they warn and run on the normal scheduler.
+x-loop: &loop
+  <<: *real
+  cap_add: [SYS_NICE]
+  environment: &loop-env
+    <<: *real-env
+    AFRG_TIME_REALTIME_PRIORITY: ${AFRG_REALTIME_PRIORITY:-10}
 
 services:
   router:
@@ -28,7 +37,7 @@ services:
     profiles: ["sim"]                   # the simulator stays off: robot_ur takes its keys
 
   robot_ur:
-    <<: *real
+    <<: *loop
     image: afrg-robot-ur
     init: true
     restart: "no"
@@ -45,7 +54,7 @@ services:
     volumes: ["${AFRG_CELL_CONFIG:-./cell.toml}:/etc/afrg/cell.toml:ro"]
 
   audio:
-    <<: *real
+    <<: *loop
     build:
       context: .
       dockerfile: services/audio/Dockerfile
@@ -61,15 +70,15 @@ services:
     group_add: ["audio"]
 
   estimator:
-    <<: *real
+    <<: *loop
     build: {network: host}
     environment:
-      <<: *real-env
+      <<: *loop-env
       AFRG_ESTIMATOR_MODEL_PATH: ${AFRG_MODEL_PATH:-}   # a path under /models; empty: the shipped model
     volumes: ["${AFRG_MODEL_DIR:-./models}:/models:ro"]
 
   controller:
-    <<: *real
+    <<: *loop
     command: ["controller", "--set", "controller.feedback=\"${AFRG_FEEDBACK:-ft}\""]
 
   telemetry:

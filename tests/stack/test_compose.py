@@ -75,6 +75,11 @@ def test_real_cell_override_runs_robot_ur_instead_of_robot_sim_in_real_time_on_t
             assert env["AFRG_TIME_MODE"] == "realtime", name  # robot_ur refuses lock-step
             assert env["AFRG_ZENOH_CONNECT"].startswith("tcp/127.0.0.1:"), name
             assert "robot_sim" not in (svc.get("depends_on") or {}), name
+    for name in ("robot_ur", "audio", "estimator", "controller"):  # the loop: SCHED_FIFO (time.realtime_priority)
+        assert services[name]["environment"]["AFRG_TIME_REALTIME_PRIORITY"] == "10", name
+        assert services[name].get("cap_add") == ["SYS_NICE"], name
+    for name in ("telemetry", "job"):
+        assert "AFRG_TIME_REALTIME_PRIORITY" not in services[name]["environment"], name
     assert services["robot_ur"]["build"]["dockerfile"] == "services/robot_ur/Dockerfile"
     assert [v["target"] for v in services["robot_ur"]["volumes"]] == ["/etc/afrg/cell.toml"]
     audio = services["audio"]
