@@ -100,7 +100,7 @@ def test_the_cell_file_documented_for_robot_ur_loads_and_runs_real_time(tmp_path
     path = tmp_path / "cell.toml"
     path.write_text(toml_text)
     config = load_config(RobotUrConfig, file=path, env={})
-    assert config.time.mode == "realtime"
+    assert config.time.mode == "realtime" and config.time.realtime_priority == 10
     assert config.robot_ur.backend == "rtde" and config.robot_ur.arm.host and config.robot_ur.netft.host
     config.robot_ur.check_backend()
 
