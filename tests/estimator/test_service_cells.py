@@ -33,8 +33,11 @@ def _alive(session, key: str) -> bool:
 
 def test_one_estimator_serves_many_cells_and_one_cells_bad_or_late_frames_touch_no_other(
         processes, endpoint, random_model_file):
+    # a deadline of 100 ms (the most allowed), not the default 2.5 ms: B's frame, sent right after
+    # A's, then joins A's batch on any but a stalled machine; only A's silence closes one on it
     proc = processes.start("estimator-cells", afrg_argv(
-        "estimator", "--model", str(random_model_file), "--cells", "mc*", "--cell", HOME.cell, "--listen", endpoint))
+        "estimator", "--model", str(random_model_file), "--cells", "mc*", "--cell", HOME.cell, "--listen", endpoint,
+        "--set", "estimator.batch_deadline_periods=10"))
     session = open_session(ZenohSettings(connect=[endpoint]))
     try:
         assert wait_for(lambda: query_stats(session, HOME, "estimator", 0.5) is not None, 30.0, 0.2), proc.output()
@@ -81,8 +84,10 @@ def test_one_estimator_serves_many_cells_and_one_cells_bad_or_late_frames_touch_
         assert b["cell"] == "mcB" and b["keys"][CellKeys("mcB").audio_psd] == \
             {"received": 140, "published": 0, "invalid": 0, "dropped": 0}
         assert b["cells"]["mcA"] == {"estimates": 130, "valid": sum(a.valid for a in answers["mcA"]), "unusable": 1}
-        batching = b["batching"]  # one deadline at least (A fell silent); fewer passes than frames
-        assert batching["closed_deadline"] >= 1 and batching["frames"] == 270 and batching["batches"] < 270
+        # A's silence closed a batch on the deadline; every tick's pair went together, but maybe the
+        # first (B is not expected before its first frame): at most 2 + 129 pairs + 10 of B alone
+        batching = b["batching"]
+        assert batching["closed_deadline"] >= 1 and batching["frames"] == 270 and batching["batches"] <= 141
         assert got["mcA"].empty() and got["mcB"].empty()  # nothing answered twice, garbage unanswered
 
         # a cell appears and vanishes with its audio service's token, no restart
