@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from .messages import (ArmWrench, AudioChunk, DiscState, ForceEstimate, FreeSpeed, JobRequest, JobStatus, JointCommand, Message,
-                       ProcessTruth, PsdFrame, RobotState, Wrench)
+                       ModelSwap, ProcessTruth, PsdFrame, RobotState, Wrench)
 
 
 def example_messages(seed: int = 0) -> list[Message]:
@@ -21,7 +21,9 @@ def example_messages(seed: int = 0) -> list[Message]:
         PsdFrame(seq=2, t=t, tick=1234, f_start_hz=250.0, df_hz=10.0,
                  psd=rng.random(35).astype("<f4"), gap=False),
         ForceEstimate(seq=3, t=t, tick=1234, force_n=3.02, estimator="psdregnet", valid=True, frame_seq=2,
-                      confidence=0.93, confidence_reason=""),
+                      confidence=0.93, confidence_reason="", model="a9cc076c1f2e"),
+        ModelSwap(seq=3, t=t, model_path="/var/lib/afrg/models/cell0-calibrated.pt", ok=True, model="5d41402abc4b",
+                  previous="a9cc076c1f2e"),
         FreeSpeed(seq=3, t=t, hz=577.7, uncertainty_hz=0.05, windows=5, applied=True),
         DiscState(seq=3, t=t, tick=1234, life_used=0.42, sharpness=0.6, mu_predicted=0.47, mu_new=0.59,
                   friction_work_j=2100.0, replace=False, material="sus304", spectral_windows=12),

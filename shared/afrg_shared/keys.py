@@ -106,6 +106,13 @@ class CellKeys:
         return f"{self.root}/force/estimate"
 
     @property
+    def estimator_model(self) -> str:
+        """Queryable of the estimator serving this cell: a :class:`~afrg_shared.messages.ModelSwap`
+        request loads another model file between two frames (hot swap, ``afrg estimator swap``), or
+        with an empty path reports the model in use; the reply is a ``ModelSwap`` too."""
+        return f"{self.root}/estimator/model"
+
+    @property
     def force_measured(self) -> str:
         return f"{self.root}/force/measured"
 

@@ -194,6 +194,25 @@ class ForceEstimate(Message):
     frame_seq: int = i64(0, 2**63 - 1, default=0)
     confidence: float = f64(0.0, 1.0, default=1.0)
     confidence_reason: str = text(max_len=128, default="")
+    # the model file the estimate came from: the first 12 hex digits of its SHA-256 ("" from a
+    # producer that does not say: older ones, the fakes)
+    model: str = text(max_len=16, default="")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ModelSwap(Message):
+    """Hot swap of the estimator's model (``afrg/<cell>/estimator/model``). As a request:
+    ``model_path`` is the model file to load (on the estimator's host; empty: only report the
+    model in use). As the reply: ``ok`` whether the estimator now runs ``model`` (short hash),
+    ``previous`` the model it ran before, ``reason`` why a swap was refused (the old model stays);
+    a status reply's ``model_path`` is the file of the model in use."""
+
+    KIND: ClassVar[str] = "model_swap"
+    model_path: str = text(max_len=4096, default="")
+    ok: bool = boolean(default=False)
+    model: str = text(max_len=16, default="")
+    previous: str = text(max_len=16, default="")
+    reason: str = text(max_len=1024, default="")
 
 
 @dataclass(frozen=True, kw_only=True)

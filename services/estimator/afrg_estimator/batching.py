@@ -9,6 +9,11 @@ gives each sample what it gives that sample alone (``FusedPSDRegNet``), a cell's
 not depend on which other cells share its batches: they are bit for bit those of the same
 frames fed one by one (the single-cell service is this code with one cell).
 
+Hot swap: :meth:`CellEstimators.prepare_swap` checks and warms up another model file beside the
+running one (any thread); :meth:`CellEstimators.apply_swap`, run on the batcher's thread between
+two batches (:meth:`FrameBatcher.call`), switches every cell to it, each keeping its stack, so no
+frame is dropped and no estimate goes invalid. Every ``ForceEstimate`` names its model.
+
 :class:`FrameBatcher` decides what a batch is. Frames are queued as they arrive (any thread);
 a batch opens with the oldest queued frame and closes as soon as every *expected* cell has a
 frame in it, when it holds ``max_batch`` frames, or ``deadline_s`` after it opened, whichever
@@ -26,6 +31,7 @@ import math
 import threading
 import time
 from collections import deque
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -81,6 +87,19 @@ def estimator_factory(kind: str, bundle: ModelBundle, min_confidence: float,
     return lambda: PsdRegNetEstimator(bundle, warmup_runs=0, min_confidence=min_confidence, forward=forward)
 
 
+class SwapRefused(ValueError):
+    """A model the running estimator will not swap to; the message says why (the old one stays)."""
+
+
+@dataclass(frozen=True)
+class PreparedSwap:
+    """A model loaded and warmed up beside the running one, ready for :meth:`CellEstimators.apply_swap`."""
+
+    bundle: ModelBundle
+    factory: Callable[[], StreamingEstimator]
+    forward: torch.nn.Module
+
+
 @dataclass
 class CellState:
     """One cell's estimator and counters."""
@@ -106,18 +125,67 @@ class CellEstimators:
     Not thread-safe: one thread (the batcher's) calls :meth:`estimate` and :meth:`drop`.
     """
 
-    def __init__(self, factory: Callable[[], StreamingEstimator], band: FrameBand) -> None:
+    def __init__(self, factory: Callable[[], StreamingEstimator], band: FrameBand, *,
+                 bundle: ModelBundle | None = None, min_confidence: float = 0.0, warmup_runs: int = 0) -> None:
         self._factory = factory
         self.band = band
         self.cells: dict[str, CellState] = {}
         self.name = factory().name
         self.forward_passes = 0
         self.batched_frames = 0  # frames that went through the network
+        self.bundle = bundle  # the model file in use (hot swap compares the next one with it)
+        self.model = bundle.short_hash if bundle is not None else ""  # ForceEstimate.model
+        self.min_confidence = float(min_confidence)
+        self.warmup_runs = int(warmup_runs)
+        self.swaps = 0
 
     @classmethod
     def from_bundle(cls, kind: str, bundle: ModelBundle, min_confidence: float,
                     warmup_runs: int = 0) -> "CellEstimators":
-        return cls(estimator_factory(kind, bundle, min_confidence, warmup_runs), FrameBand.of(bundle))
+        return cls(estimator_factory(kind, bundle, min_confidence, warmup_runs), FrameBand.of(bundle),
+                   bundle=bundle, min_confidence=min_confidence, warmup_runs=warmup_runs)
+
+    def prepare_swap(self, bundle: ModelBundle) -> PreparedSwap:
+        """Check ``bundle`` against the running model and warm its network up (any thread: the
+        cells are not touched). Raises :class:`SwapRefused` for another estimator kind, other
+        encoder settings (each differing field named), another free-speed encoding or input size."""
+        from .core import fused_network
+        from .modelfile import settings_differences
+
+        current = self.bundle
+        if self.name != "psdregnet" or current is None:
+            raise SwapRefused(f"the {self.name} estimator does not swap models (hot swap serves psdregnet)")
+        diffs = settings_differences(current.encoder_settings, bundle.encoder_settings)
+        if diffs:
+            raise SwapRefused("the new model was trained with other encoder settings than the running model's "
+                              "(the running encoder's): " + "; ".join(diffs))
+        if bundle.free_speed != current.free_speed:
+            raise SwapRefused(f"the new model wants frames encoded {_encoding(bundle)}, the running encoder makes "
+                              f"them {_encoding(current)}")
+        if (bundle.n_bins, bundle.stack_len) != (current.n_bins, current.stack_len):
+            raise SwapRefused(f"the new model takes {bundle.n_bins}x{bundle.stack_len} stacks, the running one "
+                              f"{current.n_bins}x{current.stack_len}")
+        forward = fused_network(bundle)
+        x = torch.zeros(1, 1, bundle.n_bins, bundle.stack_len)
+        with torch.inference_mode():
+            for _ in range(self.warmup_runs):
+                forward(x)
+        min_conf = self.min_confidence
+        return PreparedSwap(bundle, lambda: PsdRegNetEstimator(bundle, warmup_runs=0, min_confidence=min_conf,
+                                                               forward=forward), forward)
+
+    def apply_swap(self, prepared: PreparedSwap) -> str:
+        """Run the prepared model from the next frame on, every cell keeping its stack (the
+        batcher's thread, between two batches: :meth:`FrameBatcher.call`). Returns the previous
+        model's short hash."""
+        previous = self.model
+        for st in self.cells.values():
+            st.estimator.use_model(prepared.bundle, prepared.forward)
+        self._factory = prepared.factory
+        self.bundle = prepared.bundle
+        self.model = prepared.bundle.short_hash
+        self.swaps += 1
+        return previous
 
     def state(self, cell: str) -> CellState:
         st = self.cells.get(cell)
@@ -189,7 +257,12 @@ class CellEstimators:
         return ForceEstimate(seq=st.seq, t=frame.t, tick=frame.tick, force_n=est.force_n,
                              estimator=self.name, valid=est.valid, frame_seq=frame.seq,
                              confidence=min(1.0, max(0.0, float(est.confidence))),
-                             confidence_reason=est.reason[:128])
+                             confidence_reason=est.reason[:128], model=self.model)
+
+
+def _encoding(bundle: ModelBundle) -> str:
+    fs = bundle.free_speed
+    return "plain" if fs is None else f"relative to the free speed (nominal {fs.get('nominal_hz')} Hz)"
 
 
 @dataclass
@@ -235,6 +308,7 @@ class FrameBatcher:
         self.on_failure = on_failure or self._log_failure
         self.stats = BatchStats()
         self._queue: deque[tuple[str, PsdFrame, float]] = deque()
+        self._calls: deque[tuple[Callable[[], object], Future]] = deque()  # run between two batches
         self._expected: set[str] = set()
         self._vanished: set[str] = set()  # state to drop on the batcher's thread
         self._cond = threading.Condition()
@@ -257,6 +331,15 @@ class FrameBatcher:
             self._vanished.add(cell)
             self._cond.notify()
 
+    def call(self, fn: Callable[[], object]) -> Future:
+        """Run ``fn`` on the batcher's thread between two batches (no frame is estimated while it
+        runs, none is dropped for it); the future holds its result or exception."""
+        future: Future = Future()
+        with self._cond:
+            self._calls.append((fn, future))
+            self._cond.notify_all()
+        return future
+
     @property
     def expected(self) -> set[str]:
         with self._cond:
@@ -272,8 +355,10 @@ class FrameBatcher:
     def take(self, timeout_s: float | None = None) -> list[tuple[str, PsdFrame, float]]:
         """The next batch (``(cell, frame, arrival)``, arrival order); ``[]`` if none opened in time."""
         with self._cond:
-            if not self._queue and not self._cond.wait_for(lambda: bool(self._queue), timeout_s):
+            if not self._queue and not self._cond.wait_for(lambda: bool(self._queue or self._calls), timeout_s):
                 return []
+            if not self._queue:
+                return []  # a call arrived: run_once runs it first
             close_at = self._queue[0][2] + self.deadline_s
             while True:
                 cells = {c for c, _, _ in self._queue}
@@ -298,8 +383,14 @@ class FrameBatcher:
         """Take one batch, estimate it and publish each estimate; returns the frames handled."""
         with self._cond:
             gone, self._vanished = self._vanished, set()
+            calls, self._calls = self._calls, deque()
         for cell in gone:
             self.estimators.drop(cell)
+        for fn, future in calls:
+            try:
+                future.set_result(fn())
+            except Exception as exc:  # the caller gets it; the batcher goes on
+                future.set_exception(exc)
         batch = self.take(timeout_s)
         if not batch:
             return 0

@@ -18,12 +18,17 @@ def _toml_str(value: str) -> str:
 
 
 def _run_estimator(argv: list[str]) -> int:
+    if argv and argv[0] == "swap":  # afrg estimator swap: a client of the running service
+        from .swap import main as swap_main
+
+        return int(swap_main(list(argv[1:])))
     from afrg_shared.runtime import configure_logging
 
     from .modelfile import ModelFileError
     from .service import EstimatorConfig, main
 
-    parser = service_parser("afrg estimator", "Estimate the normal force from PSD frames (PSDRegNet or baseline).")
+    parser = service_parser("afrg estimator", "Estimate the normal force from PSD frames (PSDRegNet or baseline). "
+                            "`afrg estimator swap --model PATH` loads another model into a running one.")
     parser.add_argument("--model", metavar="PATH", help="model file written by `afrg train`")
     parser.add_argument("--kind", choices=("psdregnet", "baseline"), help="which estimator to run")
     parser.add_argument("--cells", metavar="CELLS", help="serve many cells: a glob such as 'cell*' or a comma-"
@@ -226,6 +231,10 @@ def _run_evaluate(argv: list[str]) -> int:
     parser.add_argument("--free-speed", action="store_true",
                         help="encode the frames relative to the tool's free-running speed, measured in each "
                              "trial's free phases (audio.free_speed, docs/audio.md)")
+    parser.add_argument("--calibrate-s", type=float, default=0.0, metavar="S",
+                        help="simulated trials: also simulate S s of the calibration job (afrg grind calibrate) on "
+                             "each evaluated cell, calibrate the model on it (afrg calibrate; --set calibrate.x=..) "
+                             "and report the calibrated RMSE beside the uncalibrated one (calibrated_rmse_n)")
     parser.add_argument("--no-plots", action="store_true")
     args = parser.parse_args(argv)
     from .modelfile import default_model_path
@@ -249,16 +258,17 @@ def _run_evaluate(argv: list[str]) -> int:
         if module is None:
             return 2
         return int(module.main(args.shift, model_path=str(model), out=args.out, seed=args.seed, argv=args.set,
-                               free_speed=free_speed, scenario=args.scenario))
+                               free_speed=free_speed, scenario=args.scenario, calibrate_s=args.calibrate_s))
     if not args.dataset:
         module = _stack_module("heldout", "afrg evaluate without --dataset (simulated held-out trials)")
         if module is None:
             return 2
         return int(module.main(args.set, model_path=str(model), out=args.out, scenario=args.scenario,
-                               seed=args.seed, plots=not args.no_plots, free_speed=free_speed))
-    if args.scenario or args.seed is not None or args.set:
-        print("afrg evaluate: --scenario/--seed/--set describe simulated trials; they do not apply to --dataset",
-              file=sys.stderr)
+                               seed=args.seed, plots=not args.no_plots, free_speed=free_speed,
+                               calibrate_s=args.calibrate_s))
+    if args.scenario or args.seed is not None or args.set or args.calibrate_s:
+        print("afrg evaluate: --scenario/--seed/--set/--calibrate-s describe simulated trials; they do not apply to "
+              "--dataset (calibrate a model on a recording with afrg calibrate)", file=sys.stderr)
         return 2
 
     from .dataset import DatasetError
@@ -275,7 +285,51 @@ def _run_evaluate(argv: list[str]) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------------------------
+# afrg calibrate
+
+
+def _run_calibrate(argv: list[str]) -> int:
+    if "--live" in argv:  # the whole loop on a running cell: its own options
+        from .calibrate_live import main as live_main
+
+        return int(live_main([a for a in argv if a != "--live"]))
+    parser = argparse.ArgumentParser(prog="afrg calibrate", description="Adapt a model to a new cell from a "
+                                     "short F/T-labelled recording of it (the calibration job, afrg grind calibrate, "
+                                     "recorded by afrg dataset record); write a new model file (docs/estimator.md, "
+                                     "\"Calibration\"). --live runs the job, records, calibrates and swaps the "
+                                     "running estimator in one command (afrg calibrate --live --help).")
+    parser.add_argument("--model", metavar="BASE", help="base model file (default: the shipped model)")
+    parser.add_argument("--dataset", required=True, metavar="DIR", help="the calibration recording")
+    parser.add_argument("--out", required=True, metavar="MODEL", help="calibrated model file to write")
+    parser.add_argument("--config", metavar="FILE", help="TOML file with a [calibrate] section")
+    parser.add_argument("--set", metavar="FIELD=VALUE", action="append", default=[],
+                        help="override a setting, e.g. --set calibrate.method='\"head\"' (repeatable)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    from .calibrate import CalibrateConfig, calibrate_file, format_record
+    from .dataset import DatasetError
+    from .modelfile import ModelFileError, default_model_path
+
+    base = args.model or default_model_path()
+    if base is None:
+        print("afrg calibrate: no --model given and no shipped model is installed", file=sys.stderr)
+        return 2
+    try:
+        settings = load_config(CalibrateConfig, file=args.config, overrides=args.set).calibrate
+        path, record = calibrate_file(base, args.dataset, args.out, settings, progress=not args.no_progress)
+    except (ConfigError, DatasetError, ModelFileError, ValueError) as exc:  # CalibrationRefused: a ValueError
+        print(f"afrg calibrate: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {path}: {format_record(record)}")
+    return 0
+
+
+CALIBRATE_COMMAND = Command("adapt a model to a new cell from a minute of F/T-labelled recording (--live: run the "
+                            "calibration job, record, calibrate and hot-swap the running estimator)", _run_calibrate)
+
+
 EVALUATE_COMMAND = Command("evaluate PSDRegNet and the baseline on held-out trials (metrics.json + plots)",
                            _run_evaluate)
 
-__all__ = ["EVALUATE_COMMAND", "COMMAND", "TRAIN_COMMAND", "DATASET_COMMAND", "ConfigError"]
+__all__ = ["CALIBRATE_COMMAND", "EVALUATE_COMMAND", "COMMAND", "TRAIN_COMMAND", "DATASET_COMMAND", "ConfigError"]

@@ -19,8 +19,8 @@ from typing import Mapping, Protocol
 import numpy as np
 import torch
 
-from .confidence import (DEFAULT_MIN_CONFIDENCE, REASON_BELOW, ConfidenceRule, ConfidenceTracker, rate_frames,
-                         rule_from_bundle)
+from .confidence import (DEFAULT_MIN_CONFIDENCE, REASON_BELOW, ConfidenceRule, ConfidenceTracker, rate_estimates,
+                         rate_frames, rule_from_bundle)
 from afrg_shared.messages import MAX_FORCE_N
 
 from .model import FusedPSDRegNet
@@ -103,15 +103,9 @@ class PsdRegNetEstimator:
     def __init__(self, bundle: ModelBundle, warmup_runs: int = 20, fused: bool = True, *,
                  min_confidence: float = DEFAULT_MIN_CONFIDENCE, confidence: ConfidenceRule | None = None,
                  forward: torch.nn.Module | None = None) -> None:
-        self.bundle = bundle
-        self.net = bundle.net.eval()
-        for p in self.net.parameters():
-            p.requires_grad_(False)
         self.n_bins = bundle.n_bins
         self.stack_len = bundle.stack_len
-        self._forward = forward if forward is not None else FusedPSDRegNet(self.net) if fused else self.net
-        self._mean = float(bundle.label_mean_n)
-        self._std = float(bundle.label_std_n)
+        self._load(bundle, forward if forward is not None else fused_network(bundle) if fused else bundle.net)
         # (1, 1, F, n) tensor sharing memory with the numpy stack: no copy per frame
         self._stack = np.zeros((self.n_bins, self.stack_len), dtype=np.float32)
         self._input = torch.from_numpy(self._stack).view(1, 1, self.n_bins, self.stack_len)
@@ -121,6 +115,31 @@ class PsdRegNetEstimator:
         self.confidence_rule = confidence or rule_from_bundle(bundle, hold_frames=self.stack_len)
         self._confidence = ConfidenceTracker(self.confidence_rule, max(REASON_BELOW, self.min_confidence))
         self.warmup(warmup_runs)
+
+    def _load(self, bundle: ModelBundle, forward: torch.nn.Module) -> None:
+        """Take the network, label scale and output map of ``bundle`` (``forward``: the network to run)."""
+        self.bundle = bundle
+        self.net = bundle.net.eval()
+        for p in self.net.parameters():
+            p.requires_grad_(False)
+        self._forward = forward
+        self._mean = float(bundle.label_mean_n)
+        self._std = float(bundle.label_std_n)
+        # a calibrated model's monotone output map (afrg_estimator.calibrate), or None
+        self._map = None if not bundle.output_map else (np.asarray(bundle.output_map["x_n"], float),
+                                                        np.asarray(bundle.output_map["y_n"], float))
+
+    def use_model(self, bundle: ModelBundle, forward: torch.nn.Module) -> None:
+        """Estimate with ``bundle`` (``forward``: its network, e.g. :func:`fused_network`) from the
+        next frame on, keeping the stack, the tick and the confidence state: a hot swap between two
+        frames, so no estimate goes invalid for it. Raises ``ValueError`` for a network of another
+        input size (the stack could not be kept)."""
+        if (bundle.n_bins, bundle.stack_len) != (self.n_bins, self.stack_len):
+            raise ValueError(f"the new model takes {bundle.n_bins}x{bundle.stack_len} stacks, this estimator "
+                             f"keeps {self.n_bins}x{self.stack_len}")
+        self._load(bundle, forward)
+        self.confidence_rule = rule_from_bundle(bundle, hold_frames=self.stack_len)
+        self._confidence.rule = self.confidence_rule
 
     @property
     def forward_module(self) -> torch.nn.Module:
@@ -184,7 +203,16 @@ class PsdRegNetEstimator:
 
     def finish(self, z: float, pending: Pending) -> Estimate:
         """The estimate of a frame :meth:`push` left ``pending``, from the network's z-score ``z``."""
-        return gated(z * self._std + self._mean, pending.confidence, pending.reason, self.min_confidence)
+        force = self.force_of(z * self._std + self._mean)
+        return gated(force, *self._confidence.rate_estimate(force, pending.confidence, pending.reason),
+                     self.min_confidence)
+
+    def force_of(self, network_force_n):
+        """The network's force through the model file's output map (the identity without one)."""
+        if self._map is None:
+            return network_force_n
+        mapped = np.interp(network_force_n, *self._map)
+        return float(mapped) if np.ndim(mapped) == 0 else mapped
 
     def run_offline(self, frames: np.ndarray, gap: np.ndarray | None = None, batch: int = 256, *,
                     with_confidence: bool = False) -> tuple[np.ndarray, ...]:
@@ -216,8 +244,18 @@ class PsdRegNetEstimator:
                 z = self._forward(torch.from_numpy(np.ascontiguousarray(x)).unsqueeze(1)).reshape(-1)
                 force[sel] = z.double().numpy() * self._std + self._mean
         self.reset()
+        force = np.where(valid, self.force_of(force), 0.0)
+        conf = rate_estimates(self.confidence_rule, frames, force, valid, conf)  # the consistency check
         valid = valid & (conf >= self.min_confidence)
         return (force, valid, conf) if with_confidence else (force, valid)
+
+
+def fused_network(bundle: ModelBundle) -> torch.nn.Module:
+    """The inference copy of a model file's network (:class:`~afrg_estimator.model.FusedPSDRegNet`)."""
+    net = bundle.net.eval()
+    for p in net.parameters():
+        p.requires_grad_(False)
+    return FusedPSDRegNet(net)
 
 
 def make_estimator(kind: str, bundle: ModelBundle, min_confidence: float = DEFAULT_MIN_CONFIDENCE) -> StreamingEstimator:

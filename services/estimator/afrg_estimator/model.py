@@ -130,11 +130,15 @@ class FusedPSDRegNet(nn.Module):
         the rows of a batch differently from a single row. So a multi-cell batch gives each
         cell exactly what its own frame alone gives (docs/estimator.md, "Many cells").
         """
+        y = F.relu(_rowwise_linear(self.features(x), self.fc1_wt, self.fc1_b))
+        return _rowwise_linear(y, self.fc2_wt, self.fc2_b).reshape(-1)
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, 1, n_bins, stack_len)`` -> ``(B, 512)``: the input of the fully connected head
+        (mask, both convolutions, pooling), what ``PSDRegNet.features(mask(x))`` gives."""
         y = F.relu(F.conv2d(x * self.mask, self.w1, self.b1, padding=1))
         y = F.relu(F.conv2d(y, self.w2, self.b2, padding=1))
-        y = F.adaptive_avg_pool2d(y, (4, 4)).flatten(1)
-        y = F.relu(_rowwise_linear(y, self.fc1_wt, self.fc1_b))
-        return _rowwise_linear(y, self.fc2_wt, self.fc2_b).reshape(-1)
+        return F.adaptive_avg_pool2d(y, (4, 4)).flatten(1)
 
 
 def _rowwise_linear(x: torch.Tensor, weight_t: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:

@@ -64,6 +64,7 @@ import queue
 import re
 import socket
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -470,11 +471,13 @@ class LiveRecorder:
 
 
 def run_record(config: RecordConfig, out: str | Path, *, log: Callable[[str], None] | None = None,
-               on_ready: Callable[[], None] | None = None) -> dict:
+               on_ready: Callable[[], None] | None = None, stop: threading.Event | None = None) -> dict:
     """Record trials from the cell of ``config`` into the dataset directory ``out``; return a summary.
 
     Runs until the ``[record]`` stop condition (``jobs``, ``job_id``, ``max_duration_s``) or
-    SIGTERM / SIGINT.
+    SIGTERM / SIGINT. ``on_ready()`` is called once the cell's audio and F/T force reach the
+    recorder (its subscriptions are in place): a job started then is recorded from its first event.
+    ``stop`` set ends the recording as a signal does (for a recorder run in a thread).
     """
     from afrg_shared.messages import AudioChunk, JobStatus, ProcessTruth, RobotState, Wrench
     from afrg_shared.runtime import Service
@@ -501,8 +504,7 @@ def run_record(config: RecordConfig, out: str | Path, *, log: Callable[[str], No
             + (f"job {s.job_id!r}" if s.job_id else "every job")
             + (f", stop after {s.jobs} job(s)" if s.jobs else "")
             + (f", at most {s.max_duration_s:g} s" if s.max_duration_s else "") + ")")
-        if on_ready is not None:
-            on_ready()
+        flowing = (keys.audio_raw, keys.force_measured)
         stop_reason = ""
         stop_at = math.inf
         while True:
@@ -523,7 +525,10 @@ def run_record(config: RecordConfig, out: str | Path, *, log: Callable[[str], No
                     core.on_data(kind, msg, arrival, wall)
             now = time.monotonic()
             core.poll(now)
-            if svc.stop_event.is_set():
+            if on_ready is not None and all(svc.counters(k).received for k in flowing):
+                on_ready()
+                on_ready = None
+            if svc.stop_event.is_set() or (stop is not None and stop.is_set()):
                 stop_reason = stop_reason or "signal"
                 break
             if not stop_reason:

@@ -20,6 +20,13 @@ their first frame or their audio service's token, and answers their ``.../stats`
 whose audio token goes away is no longer waited for and its stack is dropped; a glob-found
 cell's token is withdrawn with it.
 
+Hot swap: a :class:`~afrg_shared.messages.ModelSwap` query on ``afrg/<cell>/estimator/model`` (of a
+served cell; ``afrg estimator swap``) loads another model file, checks its encoder settings against
+the running model's and warms it up beside the running one, then switches every cell to it
+between two batches, each cell keeping its 40-frame stack: no frame is dropped and no estimate
+goes invalid for the swap. A refused model (another encoder, a file that does not load) leaves
+the running one. Every ``ForceEstimate`` names its model (``model``: short SHA-256 of the file).
+
 Scale-out: processes with the same ``estimator.group`` split the cells between them, each
 serving those that rendezvous hashing over the group's live members (their liveliness tokens)
 gives it; when a member goes, the others take its cells over (docs/estimator.md, "Scale-out").
@@ -34,16 +41,17 @@ import socket
 import threading
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import msgpack
 import zenoh
 
 from afrg_shared.config import ConfigError, RuntimeSettings, section, setting
 from afrg_shared.keys import CellKeys, cell_of, cell_pattern, cells_key, estimator_group, estimator_member, validate_name
-from afrg_shared.messages import Message, PsdFrame
+from afrg_shared.messages import Message, ModelSwap, PsdFrame
 from afrg_shared.runtime import Service, TypedPublisher
 
-from .batching import CellAssignment, CellEstimators, FrameBatcher, Outcome
+from .batching import CellAssignment, CellEstimators, FrameBatcher, Outcome, SwapRefused
 from .confidence import DEFAULT_MIN_CONFIDENCE
 
 ESTIMATOR_KINDS = ("psdregnet", "baseline")
@@ -162,6 +170,41 @@ class CellPresence:
                 query.reply(key, msgpack.packb({**self.svc.stats(), "cell": cell}, use_bin_type=True))
 
 
+#: how long a swap may wait for the batcher's thread to reach the gap between two batches
+SWAP_TIMEOUT_S = 10.0
+
+
+def swap_model(estimators: CellEstimators, batcher: FrameBatcher, request: ModelSwap, seq: int) -> ModelSwap:
+    """Answer one :class:`ModelSwap` request: report the model in use (empty ``model_path``), or
+    load, check and warm up the named file here and switch to it between two batches."""
+    from .modelfile import ModelFileError, load_model
+
+    current = estimators.model
+    if not request.model_path:  # status: the model in use and its file
+        path = str(estimators.bundle.path) if estimators.bundle is not None and estimators.bundle.path else ""
+        return ModelSwap(seq=seq, t=request.t, model_path=path[:4096], ok=True, model=current, previous=current)
+    try:
+        prepared = estimators.prepare_swap(load_model(Path(request.model_path)))
+        previous = batcher.call(lambda: estimators.apply_swap(prepared)).result(timeout=SWAP_TIMEOUT_S)
+    except (ModelFileError, SwapRefused) as exc:
+        return ModelSwap(seq=seq, t=request.t, model_path=request.model_path, ok=False, model=current,
+                         previous=current, reason=f"refused, still running {current}: {exc}"[:1024])
+    except Exception as exc:  # the batcher's thread did not take it in time, or it failed there
+        return ModelSwap(seq=seq, t=request.t, model_path=request.model_path, ok=False, model=estimators.model,
+                         previous=current, reason=f"the swap failed: {exc!r}"[:1024])
+    return ModelSwap(seq=seq, t=request.t, model_path=request.model_path, ok=True, model=estimators.model,
+                     previous=previous)
+
+
+def answer_swap(svc: Service, estimators: CellEstimators, batcher: FrameBatcher, request: ModelSwap,
+                reply: Callable[[ModelSwap], None]) -> None:
+    """Do one swap request (:func:`swap_model`), log it and reply."""
+    answer = swap_model(estimators, batcher, request, seq=estimators.swaps + 1)
+    svc.log.info("model swap to %s: %s", request.model_path or "(status)",
+                 f"now {answer.model} (was {answer.previous})" if answer.ok else answer.reason)
+    reply(answer)
+
+
 def main(config: EstimatorConfig) -> int:
     """Run the estimator service until SIGTERM/SIGINT."""
     estimators, model_path = build_estimators(config.estimator)
@@ -235,13 +278,20 @@ def main(config: EstimatorConfig) -> int:
                 seen.add(cells)
                 if assignment.owns(cells):
                     presence.appear(cells)
+        def on_swap(request: ModelSwap, reply) -> None:  # loading takes a while: the main thread does it
+            events.put(("swap", request, reply))
+
         for pattern in map(cell_pattern, config.served):
+            svc.serve(cells_key(pattern, svc.keys.estimator_model), ModelSwap, on_swap,
+                      lambda why: ModelSwap(seq=0, t=0.0, ok=False, model=estimators.model, reason=why))
             svc.subscribe_any(cells_key(pattern, svc.keys.audio_psd), on_message)
             declared.append(svc.session.liveliness().declare_subscriber(
                 cells_key(pattern, svc.keys.health("audio")), on_audio_health, history=True))
             if cells_key(pattern, svc.keys.stats(svc.name)) != svc.keys.stats(svc.name):  # its own: Service's
                 svc.queryable(cells_key(pattern, svc.keys.stats(svc.name)), presence.on_stats_query)
         svc.add_stats("estimator", lambda: estimators.name)
+        svc.add_stats("model", lambda: {"model": estimators.model, "swaps": estimators.swaps,
+                                        "path": str(estimators.bundle.path) if estimators.bundle else model_path})
         svc.add_stats("valid_estimates", lambda: sum(st.valid for st in list(estimators.cells.values())))
         svc.add_stats("cells", presence.cells)
         svc.add_stats("batching", batcher.stats.figures)
@@ -250,14 +300,18 @@ def main(config: EstimatorConfig) -> int:
                                             "ignored_frames": ignored["frames"]})
         worker = threading.Thread(target=batcher.run, args=(svc.stop_event,), name="estimator-batches", daemon=True)
         worker.start()
-        svc.log.info("estimating with %s from %s for %s (batches: deadline %.2f ms, at most %d frames)",
-                     estimators.name, model_path, ", ".join(config.served), config.deadline_s * 1e3,
+        svc.log.info("estimating with %s from %s (model %s) for %s (batches: deadline %.2f ms, at most %d frames)",
+                     estimators.name, model_path, estimators.model, ", ".join(config.served), config.deadline_s * 1e3,
                      config.estimator.max_batch)
         try:
             while not svc.stop_event.is_set():
                 try:
                     event = events.get(timeout=0.2)  # short waits keep signal handlers responsive
                 except queue.Empty:
+                    continue
+                if event[0] == "swap":
+                    answer_swap(svc, estimators, batcher, *event[1:])
+                    del event  # the query is finalised (its last reply sent) when nothing holds it
                     continue
                 if event[0] == "member":
                     _, name, alive = event

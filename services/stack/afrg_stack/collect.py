@@ -49,6 +49,7 @@ TRAINING_UNIT_LIMIT = 1_000_000
 #: SeedSequence spawn-key domains: training trials and held-out trials never share a seed.
 SEED_DOMAIN_TRAIN = 0
 SEED_DOMAIN_HELDOUT = 1
+SEED_DOMAIN_CALIBRATION = 2
 
 
 @dataclass(frozen=True)

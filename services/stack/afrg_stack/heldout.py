@@ -49,6 +49,16 @@ class HeldoutConfig:
     heldout: HeldoutSettings = section(HeldoutSettings)
 
 
+def heldout_and_calibrate_settings(argv: Sequence[str]):
+    """``--set`` items of `afrg evaluate`: ``heldout.*`` and ``calibrate.*`` (``--calibrate-s``)."""
+    from afrg_estimator.calibrate import CalibrateConfig
+
+    argv = list(argv)
+    calibrate = [a for a in argv if a.startswith("calibrate.")]
+    heldout = load_config(HeldoutConfig, overrides=[a for a in argv if a not in calibrate]).heldout
+    return heldout, load_config(CalibrateConfig, overrides=calibrate).calibrate
+
+
 def plan_heldout(settings: HeldoutSettings, base_scenario, seed: int) -> list[TrialSpec]:
     """Fixed points spread over the edge and one line per level, seeds of the held-out domain."""
     geometry = base_scenario.geometry
@@ -116,8 +126,11 @@ def simulate_heldout(out: str | os.PathLike, settings: HeldoutSettings = Heldout
 
 def evaluate_simulated(model_path: str | os.PathLike, out: str | os.PathLike, *,
                        settings: HeldoutSettings = HeldoutSettings(), scenario_path: str | os.PathLike | None = None,
-                       seed: int = 0, plots: bool = True, progress: bool = True, free_speed=None) -> dict:
-    """Simulate held-out trials into ``out/heldout_seed<N>`` and evaluate the model on them."""
+                       seed: int = 0, plots: bool = True, progress: bool = True, free_speed=None,
+                       calibrate_s: float = 0.0, calibrate_settings=None) -> dict:
+    """Simulate held-out trials into ``out/heldout_seed<N>`` and evaluate the model on them; with
+    ``calibrate_s`` also the model calibrated on that much of the calibration job on the same
+    cell (``calibrated_rmse_n`` and ``calibrated``, :func:`afrg_stack.calibsim.calibrated_metrics`)."""
     from afrg_estimator.evaluate import evaluate_dataset
 
     out = Path(out)
@@ -128,6 +141,14 @@ def evaluate_simulated(model_path: str | os.PathLike, out: str | os.PathLike, *,
     summary = evaluate_dataset(model_path, data, out, plots=plots, free_speed=free_speed)
     summary.update(heldout_seed=seed, scenario=str(scenario_path) if scenario_path else "default (aa6061 factory)",
                    simulate_wall_s=t1 - t0, evaluate_wall_s=time.perf_counter() - t1)
+    if calibrate_s > 0:
+        from .calibsim import calibrated_metrics
+
+        cal = calibrated_metrics(model_path, data, out, load_base_scenario(scenario_path), seed=seed,
+                                 calibrate_s=calibrate_s, settings=calibrate_settings, free_speed=free_speed,
+                                 progress=progress)
+        summary.update(calibrated_rmse_n=cal["rmse_n"], calibrated={k: cal[k] for k in (
+            "rmse_n", "mae_n", "bias_n", "per_target", "n_pairs", "calibration", "calibration_wall_s")})
     import json
 
     (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=float))
@@ -135,20 +156,26 @@ def evaluate_simulated(model_path: str | os.PathLike, out: str | os.PathLike, *,
 
 
 def main(argv: Sequence[str] | None = None, *, model_path: str, out: str, scenario: str | None, seed: int | None,
-         plots: bool = True, free_speed=None) -> int:
+         plots: bool = True, free_speed=None, calibrate_s: float = 0.0) -> int:
     """Called by `afrg evaluate` with its parsed options; ``argv`` are ``--set heldout.x=...`` items."""
     from afrg_estimator.dataset import DatasetError
     from afrg_estimator.evaluate import format_summary
     from afrg_estimator.modelfile import ModelFileError
 
     try:
-        settings = load_config(HeldoutConfig, overrides=list(argv or ())).heldout
+        settings, calibrate_settings = heldout_and_calibrate_settings(argv or ())
         summary = evaluate_simulated(model_path, out, settings=settings, scenario_path=scenario,
-                                     seed=0 if seed is None else seed, plots=plots, free_speed=free_speed)
+                                     seed=0 if seed is None else seed, plots=plots, free_speed=free_speed,
+                                     calibrate_s=calibrate_s, calibrate_settings=calibrate_settings)
     except (ConfigError, CollectError, DatasetError, ModelFileError, OSError, ValueError) as exc:
         print(f"afrg evaluate: {exc}", file=sys.stderr)
         return 2
     print(format_summary(summary))
+    if "calibrated" in summary:
+        c = summary["calibrated"]
+        print(f"calibrated on {calibrate_s:g} s of the calibration job ({c['calibration']['method']}): RMSE "
+              f"{summary['rmse_n']:.3f} -> {c['rmse_n']:.3f} N, bias {summary['bias_n']:+.3f} -> {c['bias_n']:+.3f} N "
+              f"(calibration {c['calibration_wall_s']:.1f} s)")
     print(f"held-out trials simulated in {summary['simulate_wall_s']:.1f} s, evaluated in "
           f"{summary['evaluate_wall_s']:.1f} s; wrote {out}/metrics.json")
     return 0

@@ -8,6 +8,11 @@ with ``free_speed`` a second column encodes the frames relative to the tool's fr
 also has PSDRegNet's mean confidence and the fraction of its pairs below ``min_confidence``
 (docs/estimator.md, "Confidence"): does the confidence fall where the error grows?
 
+With ``calibrate_s`` (``afrg evaluate --shift ... --calibrate-s 60``) every level also simulates
+that much of the calibration job on its own cell (:mod:`afrg_stack.calibsim`, seeds of the
+calibration domain), calibrates the model on it (``afrg calibrate``) and evaluates the calibrated
+model on the same held-out trials: the ``calibrated`` column, beside the uncalibrated one.
+
 Suites, each on held-out units and values no training collection uses (the randomized
 collection draws tool/disc units 0-3/0-15, mounts 0-3, mains 0.97-1.03, profiles workshop and
 factory, sharpness 0.85-1, AA6061):
@@ -81,7 +86,8 @@ def level_scenario(base, fields: dict):
 
 def run_suites(model_path: str | os.PathLike, out: str | os.PathLike, suites: Sequence[str], *,
                settings: HeldoutSettings = HeldoutSettings(), seed: int = 0, free_speed=None,
-               scenario_path: str | os.PathLike | None = None, progress: bool = True) -> dict:
+               scenario_path: str | os.PathLike | None = None, progress: bool = True,
+               calibrate_s: float = 0.0, calibrate_settings=None) -> dict:
     """Evaluate the model on every level of ``suites`` (plus the nominal cell, the base scenario:
     ``scenario_path`` or the default cell); returns shifts.json. The ``plain`` column is the
     encoding the model was trained on (``afrg train --free-speed`` models: relative to the free
@@ -107,13 +113,26 @@ def run_suites(model_path: str | os.PathLike, out: str | os.PathLike, suites: Se
                           "free_speeds_hz": m.get("free_speeds_hz"),
                           "mean_confidence": m.get("mean_confidence", math.nan),
                           "fraction_below_min_confidence": m.get("fraction_below_min_confidence", math.nan)}
+        if calibrate_s > 0:
+            from .calibsim import calibrated_metrics
+
+            m = calibrated_metrics(model_path, data, out / f"calibrated_{slug}", level_scenario(base, fields),
+                                   seed=seed, calibrate_s=calibrate_s, settings=calibrate_settings, progress=progress)
+            row["calibrated"] = {"rmse_n": m["rmse_n"], "bias_n": m["bias_n"], "mae_n": m["mae_n"],
+                                 "per_target": m["per_target"], "n_pairs": m["n_pairs"],
+                                 "mean_confidence": m.get("mean_confidence", math.nan),
+                                 "fraction_below_min_confidence": m.get("fraction_below_min_confidence", math.nan),
+                                 "calibration": m["calibration"], "calibration_wall_s": m["calibration_wall_s"]}
         rows.append(row)
     nominal = rows[0]
     for row in rows:
         for label in ("plain", "free_speed"):
             if label in row:
                 row[label]["rmse_vs_nominal"] = row[label]["rmse_n"] / nominal[label]["rmse_n"]
-    result = {"model": str(model_path), "heldout_seed": seed, "scenario": str(scenario_path or "default"), "settings": dataclasses.asdict(settings),
+        if "calibrated" in row:  # against the uncalibrated model on its own cell, the in-distribution figure
+            row["calibrated"]["rmse_vs_nominal"] = row["calibrated"]["rmse_n"] / nominal["plain"]["rmse_n"]
+            row["calibrated"]["improvement"] = row["plain"]["rmse_n"] / row["calibrated"]["rmse_n"]
+    result = {"model": str(model_path), "heldout_seed": seed, "calibrate_s": calibrate_s, "scenario": str(scenario_path or "default"), "settings": dataclasses.asdict(settings),
               "free_speed": None if free_speed is None else dataclasses.asdict(free_speed), "levels": rows}
     out.mkdir(parents=True, exist_ok=True)
     (out / "shifts.json").write_text(json.dumps(result, indent=2, default=float))
@@ -123,6 +142,8 @@ def run_suites(model_path: str | os.PathLike, out: str | os.PathLike, suites: Se
 
 def format_table(result: dict) -> str:
     labels = [lb for lb in ("plain", "free_speed") if lb in result["levels"][0]]
+    if "calibrated" in result["levels"][0]:
+        return format_calibrated_table(result)
     head = "| level | " + " | ".join(f"{lb} RMSE N (x nominal) | {lb} bias N | {lb} baseline RMSE N | "
                                      f"{lb} mean confidence | {lb} below min" for lb in labels)
     lines = [head + " |", "|" + "---|" * (1 + 5 * len(labels))]
@@ -137,6 +158,19 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def format_calibrated_table(result: dict) -> str:
+    """Per level: RMSE before and after calibration (x the uncalibrated nominal), bias, the factor."""
+    lines = ["| level | RMSE N before (x nominal) | bias before N | RMSE N calibrated (x nominal) | bias calibrated N "
+             "| before / calibrated | 2 / 3 / 4 N calibrated |", "|---|---|---|---|---|---|---|"]
+    for row in result["levels"]:
+        p, c = row["plain"], row["calibrated"]
+        levels = " / ".join(f"{c['per_target'][k]['rmse_n']:.3f}" for k in sorted(c["per_target"], key=float))
+        lines.append(f"| {row['level']} | {p['rmse_n']:.3f} ({p['rmse_vs_nominal']:.2f}) | {p['bias_n']:+.3f} | "
+                     f"{c['rmse_n']:.3f} ({c['rmse_vs_nominal']:.2f}) | {c['bias_n']:+.3f} | {c['improvement']:.2f} | "
+                     f"{levels} |")
+    return "\n".join(lines)
+
+
 def _plot(path: Path, rows: list[dict]) -> None:
     import matplotlib
 
@@ -145,7 +179,7 @@ def _plot(path: Path, rows: list[dict]) -> None:
 
     fig, ax = plt.subplots(figsize=(8, 3.5))
     x = range(len(rows))
-    for label, style in (("plain", "o-"), ("free_speed", "s-")):
+    for label, style in (("plain", "o-"), ("free_speed", "s-"), ("calibrated", "^-")):
         if label in rows[0]:
             ax.plot(x, [r[label]["rmse_n"] for r in rows], style, label=f"PSDRegNet ({label.replace('_', ' ')})")
     ax.set_xticks(list(x), [r["level"] for r in rows], rotation=30, ha="right")
@@ -158,25 +192,26 @@ def _plot(path: Path, rows: list[dict]) -> None:
 
 
 def main(suite: str, *, model_path: str, out: str, seed: int | None, argv: Sequence[str] = (),
-         free_speed=None, scenario: str | None = None) -> int:
+         free_speed=None, scenario: str | None = None, calibrate_s: float = 0.0) -> int:
     """Called by `afrg evaluate --shift SUITE` (``all``: every suite)."""
     from afrg_estimator.dataset import DatasetError
     from afrg_estimator.modelfile import ModelFileError
-    from afrg_shared.config import ConfigError, load_config
+    from afrg_shared.config import ConfigError
 
     from .collect import CollectError
-    from .heldout import HeldoutConfig
+    from .heldout import heldout_and_calibrate_settings
 
     suites = list(SUITES) if suite == "all" else [suite]
     if any(s not in SUITES for s in suites):
         print(f"afrg evaluate: --shift {suite!r} is not one of {[*SUITES, 'all']}", file=sys.stderr)
         return 2
     try:
-        settings = load_config(HeldoutConfig, overrides=list(argv)).heldout
+        settings, calibrate_settings = heldout_and_calibrate_settings(argv)
         result = run_suites(model_path, out, suites, settings=settings, seed=0 if seed is None else seed,
-                            free_speed=free_speed, scenario_path=scenario)
+                            free_speed=free_speed, scenario_path=scenario, calibrate_s=calibrate_s,
+                            calibrate_settings=calibrate_settings)
     except (ConfigError, CollectError, DatasetError, ModelFileError, OSError, ValueError) as exc:
-        print(f"afrg evaluate: {exc}", file=sys.stderr)
+        print(f"afrg evaluate: {exc}", file=sys.stderr)  # CalibrationRefused is a ValueError
         return 2
     print(format_table(result))
     print(f"wrote {out}/shifts.json and {out}/shifts.png")
