@@ -28,7 +28,7 @@ from .codec import MAX_PAYLOAD_BYTES, Spec
 from .config import ZenohSettings
 from .examples import example_messages
 from .keys import CellKeys
-from .messages import JobStatus, Message, MessageError, decode_any, message_types
+from .messages import JobStatus, Message, MessageError, ModelSwap, decode_any, message_types
 from .procs import ManagedProcess, afrg_argv, free_port, wait_for
 from .runtime import query_stats
 from .session import open_session
@@ -352,11 +352,14 @@ def _send_queries(session: zenoh.Session, key: str, payloads: Iterator[bytes], n
 
 
 def _is_fitting_refusal(payload: bytes) -> bool:
+    """A job query's refusal (a refused JobStatus) or a model swap's (a ModelSwap not ok), with a reason."""
     try:
-        status = JobStatus.decode(payload)
+        reply = decode_any(payload)
     except MessageError:
         return False
-    return status.state == "refused" and bool(status.reason)
+    if isinstance(reply, JobStatus):
+        return reply.state == "refused" and bool(reply.reason)
+    return isinstance(reply, ModelSwap) and not reply.ok and bool(reply.reason)
 
 
 def run_campaign(services: Sequence[str], n_per_key: int, out_dir: Path, *, seed: int = 0,
