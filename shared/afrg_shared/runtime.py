@@ -368,26 +368,40 @@ def apply_realtime_priority(settings: TimeSettings, log: logging.Logger) -> bool
     ``SCHED_FIFO`` at that priority: those started so far (a BLAS pool the imports made works for
     the control step too) and, since Linux threads inherit the policy, those started from now on.
 
-    A priority it may not take (no ``CAP_SYS_NICE``, not Linux) is logged and the service runs on
-    the normal scheduler. Returns whether the priority was taken.
+    Otherwise (lock-step, or priority 0) a real-time policy inherited from the parent process is
+    dropped: a lock-step service runs as fast as it can and, under ``SCHED_FIFO``, would starve
+    the machine. A priority it may not take (no ``CAP_SYS_NICE``, not Linux) is logged and the
+    service runs on the normal scheduler. Returns whether the priority was taken.
     """
-    priority = settings.realtime_priority
-    if settings.mode != "realtime" or priority <= 0:
+    priority = settings.realtime_priority if settings.mode == "realtime" else 0
+    if priority <= 0:
+        try:
+            if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+                _set_every_thread(os.SCHED_OTHER, 0)
+                log.info("dropped the real-time priority inherited from the parent process")
+        except (AttributeError, OSError):
+            pass  # no such scheduler calls here: nothing was inherited either
         return False
     try:
-        param = os.sched_param(priority)
-        os.sched_setscheduler(0, os.SCHED_FIFO, param)
-        for tid in os.listdir("/proc/self/task"):
-            try:
-                os.sched_setscheduler(int(tid), os.SCHED_FIFO, param)
-            except ProcessLookupError:
-                pass  # the thread ended meanwhile
+        _set_every_thread(os.SCHED_FIFO, priority)
     except (AttributeError, OSError) as exc:  # AttributeError: no sched_setscheduler on this OS
         log.warning("time.realtime_priority = %d not taken (%s): running on the normal scheduler, "
                     "so other work on this machine delays the loop", priority, exc)
         return False
     log.info("real-time priority: SCHED_FIFO %d", priority)
     return True
+
+
+def _set_every_thread(policy: int, priority: int) -> None:
+    """``policy`` at ``priority`` for this thread (which the threads it starts inherit) and for
+    every other thread of the process."""
+    param = os.sched_param(priority)
+    os.sched_setscheduler(0, policy, param)
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setscheduler(int(tid), policy, param)
+        except ProcessLookupError:
+            pass  # the thread ended meanwhile
 
 
 def query_stats(session: zenoh.Session, keys: CellKeys, service: str, timeout_s: float = 2.0) -> dict | None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 from afrg_estimator.bench import main
 
@@ -18,7 +19,11 @@ def test_bench_reports_latency_percentiles_as_json(capsys, random_model_file):
 
 
 def test_bench_cells_reports_throughput_gemm_fraction_and_latency_per_cell_count(capsys, random_model_file):
+    policy = os.sched_getscheduler(0)
     assert main(["--model", str(random_model_file), "--cells", "1,2", "--seconds", "1.5", "--json"]) == 0
+    # the estimator it started ran at real-time priority, this process did not: the test's later
+    # children (lock-step services) would inherit it and starve the machine
+    assert os.sched_getscheduler(0) == policy
     out = json.loads(capsys.readouterr().out)
     assert [p["cells"] for p in out["per_cells"]] == [1, 2] and out["cells"] == 2
     assert out["flop_per_frame"] == 2 * (16 * 33 * 38 * 25 + 32 * 31 * 36 * 16 * 25 + 512 * 64 + 64)

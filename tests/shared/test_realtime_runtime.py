@@ -17,6 +17,18 @@ from afrg_shared.runtime import apply_realtime_priority
 from prerequisites import missing_prerequisite
 
 
+#: A lock-step service's start: whether it inherited SCHED_FIFO, and whether it runs normally after.
+LOCK_STEP_CHILD = """
+import logging, os, threading
+from afrg_shared.config import TimeSettings
+from afrg_shared.runtime import apply_realtime_priority
+inherited = os.sched_getscheduler(0) == os.SCHED_FIFO
+apply_realtime_priority(TimeSettings(mode="lockstep", realtime_priority=10), logging.getLogger("t"))
+t = threading.Thread(target=lambda: None); t.start(); t.join()
+print(inherited, os.sched_getscheduler(0) == os.SCHED_OTHER)
+"""
+
+
 def _run_child(code: str) -> str:
     result = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
                             timeout=120)
@@ -49,11 +61,29 @@ def test_real_time_priority_reaches_the_threads_started_before_and_after_it():
 
 @pytest.mark.parametrize("settings", [TimeSettings(mode="lockstep", realtime_priority=7),
                                       TimeSettings(mode="realtime", realtime_priority=0)])
-def test_lock_step_or_priority_zero_leaves_the_scheduler_alone(settings, monkeypatch):
+def test_lock_step_or_priority_zero_leaves_the_normal_scheduler_alone(settings, monkeypatch):
     calls = []
     monkeypatch.setattr(os, "sched_setscheduler", lambda *a: calls.append(a), raising=False)
     assert not apply_realtime_priority(settings, logging.getLogger("t"))
     assert calls == []
+
+
+def test_a_lock_step_service_started_by_a_real_time_parent_drops_the_inherited_priority():
+    """A lock-step service runs as fast as it can: under an inherited SCHED_FIFO (a real-time
+    parent, a test process that ran a real-time tool) it would starve the machine."""
+    out = _run_child(f"""
+        import os, subprocess, sys
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(5))
+        except OSError as exc:
+            print("refused", exc)
+            raise SystemExit(0)
+        print(subprocess.run([sys.executable, "-c", {LOCK_STEP_CHILD!r}], capture_output=True, text=True,
+                             check=True).stdout)
+    """)
+    if out.startswith("refused"):
+        missing_prerequisite("real-time priority", f"SCHED_FIFO was refused to this user: {out.strip()}")
+    assert out.split() == ["True", "True"], out
 
 
 def test_a_refused_priority_is_a_warning_and_the_service_runs_on(monkeypatch, caplog):

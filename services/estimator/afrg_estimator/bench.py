@@ -57,8 +57,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--rate-hz", type=float, default=100.0, help="with --cells: each cell's frame rate")
     parser.add_argument("--threads", type=int, default=1, help="with --cells: intra-op threads (GEMM rate too)")
     parser.add_argument("--realtime-priority", type=int, default=10, metavar="P",
-                        help="with --cells: the estimator and the cells feeding it run under SCHED_FIFO at P, as "
-                             "afrg up --realtime runs a cell (0: the normal scheduler)")
+                        help="with --cells: the estimator runs under SCHED_FIFO at P, as afrg up --realtime runs "
+                             "a cell (0: the normal scheduler)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     if args.cells:

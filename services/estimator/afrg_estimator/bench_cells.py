@@ -117,19 +117,16 @@ def core_throughput(bundle, cells: int, seconds: float) -> dict:
 def realtime(model_path: str, cells: int, seconds: float, rate_hz: float, n_bins: int, threads: int = 1,
              priority: int = 0) -> dict:
     """N cells' frames at ``rate_hz`` through an ``afrg estimator --cells`` process; with
-    ``priority`` > 0 the estimator and this process (the cells) run under SCHED_FIFO at it, as
-    ``afrg up --realtime`` runs a cell's loop (docs/architecture.md, "Real time on a shared machine")."""
-    import logging
-
-    from afrg_shared.config import TimeSettings, ZenohSettings
+    ``priority`` > 0 the estimator runs under SCHED_FIFO at it, as ``afrg up --realtime`` runs a
+    cell's loop (docs/architecture.md, "Real time on a shared machine"). This process, the cells,
+    keeps the normal scheduler: it may be a test's, whose later children must not inherit it."""
+    from afrg_shared.config import ZenohSettings
     from afrg_shared.keys import CellKeys, cell_of, cell_pattern, cells_key
     from afrg_shared.messages import ForceEstimate, PsdFrame
     from afrg_shared.procs import ManagedProcess, afrg_argv, free_port, wait_for
-    from afrg_shared.runtime import apply_realtime_priority, query_stats
+    from afrg_shared.runtime import query_stats
     from afrg_shared.session import open_session
 
-    timing = TimeSettings(mode="realtime", control_rate_hz=rate_hz, realtime_priority=priority)
-    apply_realtime_priority(timing, logging.getLogger("afrg.bench"))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     home = CellKeys("benchhome")
     names = [f"bench{i}" for i in range(cells)]
