@@ -53,6 +53,7 @@ PEAK_RGB = (255, 255, 255)
 ROTATION_RGB = (0, 220, 255)
 SURFACE_RGB = (230, 140, 20)
 TARGET_SPAN_RGB = (60, 160, 255)
+ARM_FORCE_RGB = (120, 110, 200)
 FORCE_RGB = {"target": (160, 160, 160), "measured": (0, 190, 0), "estimate": (230, 0, 230), "true": (255, 90, 90)}
 #: The spectrogram's colour map (perceptual; its maximum is yellow, its minimum dark violet).
 SPECTROGRAM_COLORMAP = "viridis"
@@ -69,6 +70,16 @@ EYE_TARGET_M = (0.25, 0.10, 0.20)
 EYE_POSITION_M = (1.05, -0.75, 0.65)
 #: Counters of a stats reply that are lock-step misses (lock-step) or late periods (real time).
 MISS_COUNTERS = ("lockstep_misses", "late_periods")
+
+
+def series_style(rgb: tuple[int, ...], name: str, width: float = 1.0) -> rr.SeriesLines:
+    """A plotted series' colour, legend name and width, drawn from every sample.
+
+    No aggregation: with several samples per pixel (20 s of a 100 Hz stream in a few hundred
+    pixels) a screenshot of rerun 0.41's web viewer with its default aggregation showed a steady
+    3.05 N force at 6.1 N; drawing every sample is cheap at these rates.
+    """
+    return rr.SeriesLines(colors=[rgb], names=[name], widths=[width], aggregation_policy="off")
 
 
 def rolling(seconds: float) -> rrb.VisibleTimeRange:
@@ -98,19 +109,20 @@ def cell_dashboard(cell: str, *, robot: bool = True, window_s: float = 20.0) -> 
         rrb.Horizontal(
             spatial,
             rrb.BarChartView(origin=f"/{cell}/depth", name=f"{cell}: surface along the edge (mm; 0 = original edge)"),
-            rrb.Vertical(
-                rrb.TextDocumentView(origin=f"/{cell}/health/table", name=f"{cell}: health"),
-                rrb.StateTimelineView(origin=f"/{cell}", contents=[f"/{cell}/job/phase", f"/{cell}/health/**"],
-                                      name=f"{cell}: job phase and services (red = lost)"),
-            ),
+            # its own column, tall enough for the job's lane and five services' at the 1400 x 900
+            # the dashboard is laid out for (the browser test and the docs' screenshot use it)
+            rrb.StateTimelineView(origin=f"/{cell}", contents=[f"/{cell}/job/phase", f"/{cell}/health/**"],
+                                  name=f"{cell}: job phase and services (red = lost)"),
             column_shares=[1.3, 2, 2],
         ),
         rrb.Horizontal(
+            rrb.TextDocumentView(origin=f"/{cell}/health/table", name=f"{cell}: health"),
             rrb.TextLogView(origin=f"/{cell}/events", name=f"{cell}: events, faults, alerts"),
             rrb.TimeSeriesView(origin=f"/{cell}/rates", name=f"{cell}: message rates (msg/s)"),
             rrb.TimeSeriesView(origin=f"/{cell}/health", name=f"{cell}: alive (1/0), invalid, dropped, lock-step misses"),
+            column_shares=[1.6, 2, 1.2, 1.2],
         ),
-        row_shares=[3, 3, 2],
+        row_shares=[3, 3, 2.4],
         name=cell,
     )
 
@@ -137,7 +149,10 @@ def blueprint(cells: list[str] | tuple[str, ...] = ("cell0",), *, robot_cell: st
                                   + [f"/{c}/health/**" for c in cells], name="job phases and services, all cells"),
             name="compare cells",
         ))
-    return rrb.Blueprint(rrb.Tabs(*tabs, active_tab=0), rrb.TimePanel(timeline=TIMELINE), collapse_panels=True)
+    # Following: the viewer shows the latest data, live or of a whole .rrd, instead of playing
+    # from the start (on a software rasteriser a 1x replay takes minutes to reach the end).
+    time_panel = rrb.TimePanel(timeline=TIMELINE, state="collapsed", play_state="following")
+    return rrb.Blueprint(rrb.Tabs(*tabs, active_tab=0), time_panel, collapse_panels=True)
 
 
 class RunClock:
@@ -260,15 +275,14 @@ class TelemetryLogger:
     def log_static_scene(self, send_blueprint: bool = True) -> None:
         """Styles, the robot model and (by default) the one-cell blueprint; call once per cell."""
         for name, rgb in FORCE_RGB.items():
-            self._log(f"force/{name}", rr.SeriesLines(colors=[rgb], names=[name], widths=[1.5]), static=True)
+            self._log(f"force/{name}", series_style(rgb, name, 1.5), static=True)
         for name in ("lo", "hi"):
-            self._log(f"force/estimate_{name}", rr.SeriesLines(colors=[(230, 0, 230, 110)], names=[f"estimate {name}"],
-                                                               widths=[0.8]), static=True)
-        self._log("force/confidence", rr.SeriesLines(colors=[FORCE_RGB["estimate"]], names=["estimate confidence (0-1)"],
-                                                     widths=[1.0]), static=True)
-        self._log("tool/rotation_hz", rr.SeriesLines(colors=[ROTATION_RGB], names=["true rotation"]), static=True)
-        self._log("tool/peak_hz", rr.SeriesLines(colors=[PEAK_RGB], names=["PSD peak (acoustic estimate)"]),
+            self._log(f"force/estimate_{name}", series_style((230, 0, 230, 110), f"estimate {name}", 0.8), static=True)
+        self._log("force/confidence", series_style(FORCE_RGB["estimate"], "estimate confidence (0-1)", 1.0),
                   static=True)
+        self._log("force/arm", series_style(ARM_FORCE_RGB, "arm (joint torques)", 1.0), static=True)
+        self._log("tool/rotation_hz", series_style(ROTATION_RGB, "true rotation"), static=True)
+        self._log("tool/peak_hz", series_style(PEAK_RGB, "PSD peak (acoustic estimate)"), static=True)
         self._log("job/phase", rr.StateConfiguration(values=list(JOB_PHASE_RGB), colors=list(JOB_PHASE_RGB.values())),
                   static=True)
         if self.robot:

@@ -159,6 +159,8 @@ def main(config: TelemetryConfig) -> int:
                     return
                 cell, name = parts[1], parts[3]
                 alive = sample.kind == zenoh.SampleKind.PUT
+                if not alive and (cell, name) == (config.cell, "telemetry"):
+                    return  # our own token, going as we stop: not a lost service
                 with lock:
                     (seen.add if alive else seen.discard)((cell, name))
                     cells[cell].log_health(name, alive)
