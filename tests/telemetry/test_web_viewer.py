@@ -46,7 +46,7 @@ from afrg_shared.messages import ForceEstimate, JobStatus, ProcessTruth, PsdFram
 from afrg_shared.procs import ManagedProcess, afrg_argv, free_port, wait_for
 from afrg_shared.session import open_session
 from afrg_stack.up import UpOptions, service_argv
-from afrg_telemetry.bridge import (ALIVE_RGB, LOST_RGB, PEAK_RGB, SCENE_BACKGROUND_RGB, SURFACE_RGB, WORKPIECE_RGB,
+from afrg_telemetry.bridge import (ALIVE_RGB, LOST_RGB, SCENE_BACKGROUND_RGB, SURFACE_RGB, WORKPIECE_RGB,
                                    TelemetryLogger)
 from afrg_telemetry.webview import (CHROMIUM, Settled, WebViewer, headless_chromium, optimized, save_small_png,
                                    serve_web, watch)
@@ -54,8 +54,9 @@ from afrg_telemetry.webview import (CHROMIUM, Settled, WebViewer, headless_chrom
 ESTIMATE_RGB = (230, 0, 230)   # magenta and green: colours the viewer's own UI does not use
 MEASURED_RGB = (0, 190, 0)
 KEYS = CellKeys()
-#: The bottom of the viridis colour map: the spectrogram's background (no power).
+#: The bottom and the top of the viridis colour map: the spectrogram's background (no power), its peak.
 VIRIDIS_BOTTOM_RGB = (68, 1, 84)
+VIRIDIS_TOP_RGB = (253, 231, 37)
 #: The viewer fills a state lane with its configured colour lightened by about a fifth of white
 #: (measured in rerun 0.41: alive (40, 170, 130) is drawn (86, 188, 157)).
 LANE_WHITE_SHARE = 0.215
@@ -115,11 +116,13 @@ def depth_bar_pixels(image: Image.Image) -> int:
 
 
 def spectrogram_peak_shift_px(image: Image.Image) -> float:
-    """How far (screen pixels, up positive) the spectrogram's white peak line moves from the oldest
-    third of the image to the newest third; 0 when no spectrogram is drawn.
+    """How far (screen pixels, up positive) the spectrogram's ridge (the strongest bins, the top of
+    the colour map) moves from the oldest third of the image to the newest third; 0 when no
+    spectrogram is drawn.
 
-    The image is found by its dark-violet background (the bottom of the colour map); the line is
-    the white inside it.
+    The image is found by its dark-violet background (the bottom of the colour map); in each of
+    its columns the ridge is the pixel nearest the colour map's yellow top (the white peak line,
+    the cyan rotation line and the grey labels are far from it).
     """
     pixels = np.asarray(image.convert("RGB"), dtype=np.int16)
     dark = np.all(np.abs(pixels - np.array(VIRIDIS_BOTTOM_RGB)) <= 30, axis=-1)
@@ -130,11 +133,13 @@ def spectrogram_peak_shift_px(image: Image.Image) -> float:
     left, right = np.percentile(cols, [1, 99]).astype(int)
     left += (right - left) // 10  # the frequency labels overlap the image's left edge
     box = pixels[top:bottom + 1, left:right + 1]
-    ys, xs = np.nonzero(np.all(np.abs(box - np.array(PEAK_RGB)) <= 40, axis=-1))
-    if xs.size < 30:
+    distance = np.abs(box - np.array(VIRIDIS_TOP_RGB)).max(axis=-1)
+    ridge_rows, ridge_cols = distance.argmin(axis=0), np.flatnonzero(distance.min(axis=0) <= 60)
+    if ridge_cols.size < 30:
         return 0.0
-    third = (right - left) / 3.0
-    old, new = ys[xs <= third], ys[xs >= 2 * third]
+    third = box.shape[1] / 3.0
+    old = ridge_rows[ridge_cols[ridge_cols <= third]]
+    new = ridge_rows[ridge_cols[ridge_cols >= 2 * third]]
     return float(np.median(old) - np.median(new)) if old.size and new.size else 0.0
 
 
