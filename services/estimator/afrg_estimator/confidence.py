@@ -18,6 +18,13 @@ Every estimate gets a confidence in [0, 1], the minimum of these checks on the n
   the mean squared z-score of the frame over the bins, 1 up to the training frames' 99.9th
   percentile ``ood_threshold``, 0 at 4x it (log-linear). Absent from older model files (the
   shipped one): the check is off there.
+* **consistency with the speed drop** (PSDRegNet only, where the model file holds its record,
+  :mod:`afrg_estimator.consistency`): the network's force against the force the frame's peak
+  frequency implies on the baseline's fitted curve, ``ln|difference|`` averaged over the last
+  second of estimates; 1 up to the training frames' 95th percentile, 0.5 at 2x it. The check
+  that responds where an acoustic shift breaks the estimate (docs/estimator.md). It needs the
+  network's output, so the estimator applies it after the forward pass
+  (:meth:`ConfidenceTracker.rate_estimate`, :func:`rate_estimates` offline).
 
 Clipping is visible only in the raw audio: it is not a check here (it shows in a frame only as
 extra broadband power, which the peak-to-floor check sees when it is strong).
@@ -36,6 +43,9 @@ import numpy as np
 
 from afrg_shared.spectrum import peak_frequencies
 
+from .consistency import RECORD_KEY as CONSISTENCY_KEY
+from .consistency import Consistency, RunningMean
+
 #: Default ``estimator.min_confidence``: below it an estimate is published invalid. Nominal
 #: held-out frames score 1.0 on every check but for rare frames; see docs/estimator.md.
 DEFAULT_MIN_CONFIDENCE = 0.5
@@ -48,7 +58,7 @@ TRAINING_RANGE_PERCENTILES = (0.1, 99.9)
 OOD_PERCENTILE = 99.9
 OOD_ZERO_AT = 4.0  # the OOD score at this multiple of the threshold scores 0
 
-CHECKS = ("gap", "silence", "peak_floor", "peak_range", "ood")
+CHECKS = ("gap", "silence", "peak_floor", "peak_range", "ood", "consistency")
 
 
 @dataclass(frozen=True)
@@ -66,6 +76,7 @@ class ConfidenceRule:
     frame_mean: tuple[float, ...] | None = None
     frame_std: tuple[float, ...] | None = None
     ood_threshold: float | None = None
+    consistency: Consistency | None = None
 
     def __post_init__(self) -> None:
         lo, hi = self.peak_range_hz
@@ -130,7 +141,14 @@ def _reason(rule: ConfidenceRule, check: str, scores: Mapping[str, np.ndarray], 
     if check == "peak_range":
         lo, hi = rule.peak_range_hz
         return f"peak {scores['_peak_hz'][i]:.0f} Hz outside the {rule.range_source} range {lo:.0f}-{hi:.0f} Hz"
-    return f"out of distribution (score {scores['_ood'][i]:.1f} > {rule.ood_threshold:.1f})"
+    if check == "ood":
+        return f"out of distribution (score {scores['_ood'][i]:.1f} > {rule.ood_threshold:.1f})"
+    return consistency_reason(rule.consistency, float(scores["_consistency"][i]))
+
+
+def consistency_reason(check: Consistency, mean_log: float) -> str:
+    return (f"estimate disagrees with the tool's speed drop ({math.exp(mean_log) - check.floor_n:.2f} N over "
+            f"{check.smooth_frames} frames > {check.threshold_n - check.floor_n:.2f} N)")
 
 
 def rate_frames(rule: ConfidenceRule, frames: np.ndarray, gap: np.ndarray | None = None, *,
@@ -154,6 +172,21 @@ def rate_frames(rule: ConfidenceRule, frames: np.ndarray, gap: np.ndarray | None
     return conf, reasons
 
 
+def rate_estimates(rule: ConfidenceRule, frames: np.ndarray, force_n: np.ndarray, has_estimate: np.ndarray,
+                   confidence: np.ndarray) -> np.ndarray:
+    """The confidence of a recording's estimates (``force_n`` where ``has_estimate``, in order)
+    with the consistency check applied on top of :func:`rate_frames`' ``confidence`` (what
+    :meth:`ConfidenceTracker.rate_estimate` gives estimate by estimate; unchanged without a
+    consistency record)."""
+    check = rule.consistency
+    conf = np.asarray(confidence, np.float64)
+    if check is None or not len(conf):
+        return conf
+    peak = peak_frequencies(np.asarray(frames, np.float64), rule.f_start_hz, rule.df_hz)
+    avg = check.averaged(force_n, peak, has_estimate)
+    return np.where(np.isfinite(avg), np.minimum(conf, check.score(np.nan_to_num(avg))), conf)
+
+
 class ConfidenceTracker:
     """Streaming confidence: ``step(psd, gap) -> (confidence, reason)``."""
 
@@ -164,6 +197,8 @@ class ConfidenceTracker:
 
     def reset(self) -> None:
         self._since_silent = math.inf
+        self._peak_hz = math.nan
+        self._disagreement = None if self.rule.consistency is None else RunningMean(self.rule.consistency.smooth_frames)
 
     def step(self, psd: np.ndarray, gap: bool = False, scores: Mapping[str, np.ndarray] | None = None
              ) -> tuple[float, str]:
@@ -173,11 +208,27 @@ class ConfidenceTracker:
             return 0.0, "audio gap"
         s = scores if scores is not None else frame_scores(self.rule, np.asarray(psd, dtype=np.float64)[None, :])
         self._since_silent = 0 if s["silence"][0] < 1.0 else self._since_silent + 1
+        self._peak_hz = float(s["_peak_hz"][0])
         values = [1.0, 0.0 if self._since_silent < self.rule.hold_frames else 1.0,
                   float(s["peak_floor"][0]), float(s["peak_range"][0]), float(s["ood"][0])]
         k = int(np.argmin(values))
         conf = values[k]
         return conf, (_reason(self.rule, CHECKS[k], s, 0) if conf < self.reason_below else "")
+
+    def rate_estimate(self, force_n: float, confidence: float, reason: str) -> tuple[float, str]:
+        """The confidence and reason of the estimate ``force_n`` of the frame last stepped
+        (rated ``confidence``, ``reason``), with the consistency check applied; a new rule
+        (a hot swap) restarts its average."""
+        check = self.rule.consistency
+        if check is None or not math.isfinite(force_n):
+            return confidence, reason
+        if self._disagreement is None or self._disagreement.n != check.smooth_frames:
+            self._disagreement = RunningMean(check.smooth_frames)
+        mean_log = self._disagreement.push(check.log_disagreement_one(force_n, self._peak_hz))
+        score = check.score_one(mean_log)
+        if score >= confidence:
+            return confidence, reason
+        return score, (consistency_reason(check, mean_log) if score < self.reason_below else "")
 
 
 def rule_from_bundle(bundle: Any, hold_frames: int = 1) -> ConfidenceRule:
@@ -201,6 +252,10 @@ def rule_from_bundle(bundle: Any, hold_frames: int = 1) -> ConfidenceRule:
     if meta.get("frame_mean") and meta.get("frame_std") and meta.get("ood_threshold"):
         ood = dict(frame_mean=tuple(float(v) for v in meta["frame_mean"]),
                    frame_std=tuple(float(v) for v in meta["frame_std"]), ood_threshold=float(meta["ood_threshold"]))
+    # a calibrated model (afrg calibrate) moved the network's force, not the baseline curve the
+    # check compares it with: off there until a calibration refits it (docs/estimator.md)
+    if meta.get(CONSISTENCY_KEY) and not (bundle.metadata or {}).get("calibration"):
+        ood["consistency"] = Consistency.from_dict(meta[CONSISTENCY_KEY])
     return ConfidenceRule(f_start_hz=f_start, df_hz=df, peak_range_hz=(lo, hi), range_source=source,
                           peak_margin_hz=df, hold_frames=hold_frames, **ood)
 
@@ -222,4 +277,4 @@ def training_record(frames: np.ndarray, f_start_hz: float, df_hz: float) -> dict
 
 
 __all__ = ["CHECKS", "DEFAULT_MIN_CONFIDENCE", "ConfidenceRule", "ConfidenceTracker", "METADATA_KEY", "frame_scores",
-           "peak_frequencies", "rate_frames", "rule_from_bundle", "training_record"]
+           "peak_frequencies", "rate_estimates", "rate_frames", "rule_from_bundle", "training_record"]

@@ -19,8 +19,8 @@ from typing import Mapping, Protocol
 import numpy as np
 import torch
 
-from .confidence import (DEFAULT_MIN_CONFIDENCE, REASON_BELOW, ConfidenceRule, ConfidenceTracker, rate_frames,
-                         rule_from_bundle)
+from .confidence import (DEFAULT_MIN_CONFIDENCE, REASON_BELOW, ConfidenceRule, ConfidenceTracker, rate_estimates,
+                         rate_frames, rule_from_bundle)
 from afrg_shared.messages import MAX_FORCE_N
 
 from .model import FusedPSDRegNet
@@ -203,7 +203,8 @@ class PsdRegNetEstimator:
 
     def finish(self, z: float, pending: Pending) -> Estimate:
         """The estimate of a frame :meth:`push` left ``pending``, from the network's z-score ``z``."""
-        return gated(self.force_of(z * self._std + self._mean), pending.confidence, pending.reason,
+        force = self.force_of(z * self._std + self._mean)
+        return gated(force, *self._confidence.rate_estimate(force, pending.confidence, pending.reason),
                      self.min_confidence)
 
     def force_of(self, network_force_n):
@@ -244,6 +245,7 @@ class PsdRegNetEstimator:
                 force[sel] = z.double().numpy() * self._std + self._mean
         self.reset()
         force = np.where(valid, self.force_of(force), 0.0)
+        conf = rate_estimates(self.confidence_rule, frames, force, valid, conf)  # the consistency check
         valid = valid & (conf >= self.min_confidence)
         return (force, valid, conf) if with_confidence else (force, valid)
 

@@ -239,7 +239,9 @@ def train_and_save(stacks: StackSet, out_path: str | os.PathLike, encoder_settin
     meta[CONFIDENCE_KEY] = confidence_record(stacks, result.train_index, float(enc["f_start_hz"]), df_hz)
     path = save_model(out_path, result.net, label_mean_n=result.label_mean_n, label_std_n=result.label_std_n,
                       encoder_settings=enc, baseline=baseline.to_dict(), metadata=meta)
-    return path, result
+    from .stats import add_consistency_from_stacks  # needs the written network's estimates
+
+    return add_consistency_from_stacks(path, stacks), result
 
 
 def confidence_record(stacks: StackSet, train_index: np.ndarray, f_start_hz: float, df_hz: float) -> dict:

@@ -5,8 +5,9 @@ mains voltage, another tool unit). For every level the held-out trials of `afrg 
 simulated (same plan, same held-out seeds) and both estimators of the model file run over them;
 with ``free_speed`` a second column encodes the frames relative to the tool's free-running speed
 (docs/audio.md). Output: a table, ``shifts.json`` and ``shifts.png`` (RMSE per level). Each row
-also has PSDRegNet's mean confidence and the fraction of its pairs below ``min_confidence``
-(docs/estimator.md, "Confidence"): does the confidence fall where the error grows?
+also has PSDRegNet's mean confidence, the fraction of its pairs below ``min_confidence`` (what
+the service would publish invalid) and the RMSE over the pairs still valid (``rmse_valid_n``;
+docs/estimator.md, "Confidence"): does the confidence fall where the error grows?
 
 With ``calibrate_s`` (``afrg evaluate --shift ... --calibrate-s 60``) every level also simulates
 that much of the calibration job on its own cell (:mod:`afrg_stack.calibsim`, seeds of the
@@ -112,7 +113,8 @@ def run_suites(model_path: str | os.PathLike, out: str | os.PathLike, suites: Se
                           "baseline_rmse_n": m.get("baseline", {}).get("rmse_n", math.nan),
                           "free_speeds_hz": m.get("free_speeds_hz"),
                           "mean_confidence": m.get("mean_confidence", math.nan),
-                          "fraction_below_min_confidence": m.get("fraction_below_min_confidence", math.nan)}
+                          "fraction_below_min_confidence": m.get("fraction_below_min_confidence", math.nan),
+                          "rmse_valid_n": m.get("confidence", {}).get("rmse_at_or_above_n", math.nan)}
         if calibrate_s > 0:
             from .calibsim import calibrated_metrics
 
@@ -145,15 +147,15 @@ def format_table(result: dict) -> str:
     if "calibrated" in result["levels"][0]:
         return format_calibrated_table(result)
     head = "| level | " + " | ".join(f"{lb} RMSE N (x nominal) | {lb} bias N | {lb} baseline RMSE N | "
-                                     f"{lb} mean confidence | {lb} below min" for lb in labels)
-    lines = [head + " |", "|" + "---|" * (1 + 5 * len(labels))]
+                                     f"{lb} mean confidence | {lb} below min | {lb} RMSE N of valid" for lb in labels)
+    lines = [head + " |", "|" + "---|" * (1 + 6 * len(labels))]
     for row in result["levels"]:
         cells = []
         for lb in labels:
             r = row[lb]
             cells += [f"{r['rmse_n']:.3f} ({r['rmse_vs_nominal']:.2f})", f"{r['bias_n']:+.3f}", f"{r['baseline_rmse_n']:.3f}",
                       f"{r.get('mean_confidence', math.nan):.3f}",
-                      f"{r.get('fraction_below_min_confidence', math.nan):.2%}"]
+                      f"{r.get('fraction_below_min_confidence', math.nan):.2%}", f"{r.get('rmse_valid_n', math.nan):.3f}"]
         lines.append(f"| {row['level']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
