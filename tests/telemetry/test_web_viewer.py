@@ -9,10 +9,11 @@ The real ``rerun --serve-web`` binary and headless Chromium opening the viewer p
   colours picked for the test, the arm and the workpiece, the spectrogram's peak row rising with
   the tool speed, the lost service's lane red and the depth bars;
 - a real ``afrg up`` run (F/T feedback, a short fixed-point job) whose audio service the test
-  starts itself and kills by PID 2.5 s of run time into contact, its ``run.rrd`` served by the
-  viewer: the spectrogram's peak row falls as the loaded tool slows, the audio service's lane is
-  red and no other one is, the depth bars are drawn, and the recording's depth abscissa is in
-  millimetres along the edge. ``AFRG_DASHBOARD_PNG=FILE`` also writes that screenshot to FILE
+  starts itself and kills by PID 2.5 s of run time into contact: the recording holds the loss at
+  the kill's run time and a depth abscissa in millimetres along the edge; its ``run.rrd``,
+  compacted, served by the viewer: the spectrogram's peak row falls as the loaded tool slows, the
+  audio service's lane is red and no other one is, the depth bars are drawn.
+  ``AFRG_DASHBOARD_PNG=FILE`` also writes the dashboard, once it has stopped changing, to FILE
   (docs/telemetry.md regenerates the docs' screenshot this way).
 
 Every check waits on its condition in the screenshots, with a deadline: on the software
@@ -312,17 +313,27 @@ def run_afrg_up_killing_audio(tmp_path: Path, timeout_s: float = 420.0) -> Kille
     return KilledAudioRun(out, seen["contact_s"], killed_s, up.output())
 
 
-def depth_abscissa_mm(recording: Path) -> np.ndarray:
-    """The abscissa of the last ``depth/surface`` bar chart in ``recording``."""
-    last = None
+def recorded(recording: Path, entity: str, component: str) -> list[tuple[float, object]]:
+    """``(run_time s, value)`` of one component of ``entity`` in ``recording``, in time order."""
+    rows = []
     with warnings.catch_warnings():  # a FileSink's .rrd has no footer: the reader says so
         warnings.simplefilter("ignore")
         for chunk in rc.RrdReader(recording).stream():
-            if chunk.entity_path == "/cell0/depth/surface" and not chunk.is_static:
+            if chunk.entity_path == entity and not chunk.is_static:
                 batch = chunk.to_record_batch()
-                last = batch.column(batch.schema.names.index("BarChart:abscissa")).to_pylist()[-1]
-    assert last is not None, f"no depth profile in {recording}"
-    return np.asarray(last[0]["buffer"], dtype=np.float64)
+                names = batch.schema.names
+                if component in names:
+                    times_ns = batch.column(names.index("run_time")).cast("int64").to_pylist()
+                    rows += [(t_ns / 1e9, v) for t_ns, v in zip(times_ns, batch.column(names.index(component)).to_pylist())
+                             if v is not None]
+    return sorted(rows, key=lambda row: row[0])
+
+
+def depth_abscissa_mm(recording: Path) -> np.ndarray:
+    """The abscissa of the last ``depth/surface`` bar chart in ``recording``."""
+    charts = recorded(recording, "/cell0/depth/surface", "BarChart:abscissa")
+    assert charts, f"no depth profile in {recording}"
+    return np.asarray(charts[-1][1][0]["buffer"], dtype=np.float64)
 
 
 def real_dashboard_drawn(shot: Image.Image) -> bool:
@@ -345,6 +356,11 @@ def test_dashboard_of_a_real_afrg_up_run_shows_the_tool_slowing_the_killed_audio
     assert start_mm - 1.0 <= x_mm.min() and x_mm.max() <= start_mm + length_mm + 1.0, (
         f"depth abscissa {x_mm.min():.1f}..{x_mm.max():.1f} is not mm along the edge ({start_mm:.0f}..{start_mm + length_mm:.0f})")
     assert x_mm.max() - x_mm.min() == pytest.approx(length_mm, rel=0.02)
+
+    lost_s = [t for t, text in recorded(run.out / "run.rrd", "/cell0/events", "TextLog:text")
+              if text == ["service audio LOST"]]
+    assert len(lost_s) == 1 and run.killed_s - 0.5 <= lost_s[0] <= run.killed_s + 3.0, (
+        f"audio killed at run time {run.killed_s:.2f} s, recorded lost at {lost_s}")
 
     compact = optimized(run.out / "run.rrd", tmp_path / "run-optimized.rrd")
     with serve_web(compact, log_dir=tmp_path / "logs") as viewer:
