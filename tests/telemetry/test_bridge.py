@@ -24,7 +24,8 @@ KEYS = CellKeys()
 KEY_OF = {"audio_chunk": KEYS.audio_raw, "psd_frame": KEYS.audio_psd, "force_estimate": KEYS.force_estimate,
           "wrench": KEYS.force_measured, "robot_state": KEYS.robot_state, "joint_command": KEYS.robot_command,
           "process_truth": KEYS.process_truth, "job_status": KEYS.job_events, "job_request": KEYS.root + "/job/log",
-          "free_speed": KEYS.tool_free_speed, "arm_wrench": KEYS.force_arm, "disc_state": KEYS.tool_disc}
+          "free_speed": KEYS.tool_free_speed, "arm_wrench": KEYS.force_arm, "disc_state": KEYS.tool_disc,
+          "model_swap": KEYS.estimator_model}  # a swap's query payload: put where a query goes
 
 
 def chunks(path):
@@ -76,7 +77,7 @@ def test_recording_holds_every_stream_the_cell_published(recording):
                 fields["tick"] = tick
             session.put(KEY_OF[msg.KIND], dataclasses.replace(msg, **fields).encode())
     session.put(KEYS.force_measured, b"\x00garbage")
-    recorded = 9  # of the 12 kinds: not raw audio, joint commands, job requests
+    recorded = 9  # of the 13 kinds: not raw audio, joint commands, job requests, model swaps
     assert wait_for(lambda: (query_stats(session, KEYS, "telemetry", 0.5) or {}).get("logged") == ticks * recorded,
                     20.0)
     stats = query_stats(session, KEYS, "telemetry")
